@@ -1,0 +1,1 @@
+"""Subcommands of the `cnos` CLI, each a thin layer over the library."""
