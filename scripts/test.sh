@@ -1,0 +1,7 @@
+#!/usr/bin/env bash
+# Set up everything from nothing and run the whole test suite, then the Blender 4.2 LTS compatibility check.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup_env.sh blender,runtime,dev
+.venv/bin/python -m pytest -q -p no:cacheprovider "$@"
+bash .ci/blender42_check.sh
