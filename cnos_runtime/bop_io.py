@@ -1,0 +1,270 @@
+"""Read and write BOP datasets: JSON files, scene annotations, masks, depth and the folder layout.
+
+Follows bop_toolkit's `inout` (loading) and `dataset_params` (paths). After loading, the integer keys of
+scene JSONs are ints, matrices are float64 numpy arrays (`cam_K`, `cam_R_*` 3x3, `cam_t_*` shape (3,), mm).
+Every missing or malformed file raises CnosError naming the file and the problem.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image
+
+from .errors import CnosError
+
+TARGETS_FILE = "test_targets_bop19.json"
+RGB_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif")
+
+
+def load_json(path: str | Path) -> Any:
+    """Parse a JSON file; a missing or invalid file raises CnosError naming it."""
+    path = Path(path)
+    try:
+        with path.open("r", encoding="utf-8") as handle:
+            return json.load(handle)
+    except FileNotFoundError:
+        raise CnosError(f"{path}: file not found") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise CnosError(f"{path}: invalid JSON ({error})") from None
+    except OSError as error:
+        raise CnosError(f"{path}: cannot read ({error})") from None
+
+
+def _to_jsonable(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, dict):
+        return {str(key): _to_jsonable(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_to_jsonable(item) for item in value]
+    return value
+
+
+def save_json_atomic(path: str | Path, obj: Any) -> Path:
+    """Write `obj` as JSON via a temporary sibling file renamed into place (numpy values are converted)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(handle, "w", encoding="utf-8") as out:
+            json.dump(_to_jsonable(obj), out, indent=2)
+        os.replace(temp_name, path)
+    except BaseException:
+        Path(temp_name).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _int_keyed(path: Path, data: Any) -> dict[int, Any]:
+    if not isinstance(data, dict):
+        raise CnosError(f"{path}: expected a JSON object keyed by id, got {type(data).__name__}")
+    try:
+        return {int(key): value for key, value in data.items()}
+    except ValueError as error:
+        raise CnosError(f"{path}: keys must be integer ids ({error})") from None
+
+
+def _matrix(path: Path, entry: dict, key: str, shape: tuple[int, ...], where: str) -> np.ndarray:
+    try:
+        return np.asarray(entry[key], dtype=np.float64).reshape(shape)
+    except KeyError:
+        raise CnosError(f"{path}: {where} lacks '{key}'") from None
+    except (ValueError, TypeError):
+        raise CnosError(f"{path}: {where} '{key}' is not {len(np.empty(shape).ravel())} numbers") from None
+
+
+def load_scene_camera(path: str | Path) -> dict[int, dict[str, Any]]:
+    """scene_camera.json -> {im_id: {"cam_K": 3x3, "depth_scale": float, "cam_R_w2c"?: 3x3, "cam_t_w2c"?: (3,)}}."""
+    path = Path(path)
+    cameras = {}
+    for im_id, entry in _int_keyed(path, load_json(path)).items():
+        where = f"image {im_id}"
+        camera = dict(entry)
+        camera["cam_K"] = _matrix(path, entry, "cam_K", (3, 3), where)
+        camera["depth_scale"] = float(entry.get("depth_scale", 1.0))
+        if "cam_R_w2c" in entry:
+            camera["cam_R_w2c"] = _matrix(path, entry, "cam_R_w2c", (3, 3), where)
+        if "cam_t_w2c" in entry:
+            camera["cam_t_w2c"] = _matrix(path, entry, "cam_t_w2c", (3,), where)
+        cameras[im_id] = camera
+    return cameras
+
+
+def load_scene_gt(path: str | Path) -> dict[int, list[dict[str, Any]]]:
+    """scene_gt.json -> {im_id: [{"obj_id": int, "cam_R_m2c": 3x3, "cam_t_m2c": (3,)}, ...]} (list index = gt_id)."""
+    path = Path(path)
+    scene_gt = {}
+    for im_id, instances in _int_keyed(path, load_json(path)).items():
+        if not isinstance(instances, list):
+            raise CnosError(f"{path}: image {im_id} must hold a list of instances")
+        parsed = []
+        for gt_id, entry in enumerate(instances):
+            where = f"image {im_id} instance {gt_id}"
+            if "obj_id" not in entry:
+                raise CnosError(f"{path}: {where} lacks 'obj_id'")
+            parsed.append({
+                **entry,
+                "obj_id": int(entry["obj_id"]),
+                "cam_R_m2c": _matrix(path, entry, "cam_R_m2c", (3, 3), where),
+                "cam_t_m2c": _matrix(path, entry, "cam_t_m2c", (3,), where),
+            })
+        scene_gt[im_id] = parsed
+    return scene_gt
+
+
+GT_INFO_KEYS = ("bbox_obj", "bbox_visib", "px_count_all", "px_count_visib", "visib_fract")
+
+
+def load_scene_gt_info(path: str | Path) -> dict[int, list[dict[str, Any]]]:
+    """scene_gt_info.json -> {im_id: [{"bbox_obj": [x,y,w,h], "bbox_visib", "px_count_*", "visib_fract"}, ...]}."""
+    path = Path(path)
+    scene_gt_info = {}
+    for im_id, instances in _int_keyed(path, load_json(path)).items():
+        if not isinstance(instances, list):
+            raise CnosError(f"{path}: image {im_id} must hold a list of instances")
+        parsed = []
+        for gt_id, entry in enumerate(instances):
+            missing = [key for key in GT_INFO_KEYS if key not in entry]
+            if missing:
+                raise CnosError(f"{path}: image {im_id} instance {gt_id} lacks {missing}")
+            parsed.append({
+                **entry,
+                "bbox_obj": [int(v) for v in entry["bbox_obj"]],
+                "bbox_visib": [int(v) for v in entry["bbox_visib"]],
+                "visib_fract": float(entry["visib_fract"]),
+            })
+        scene_gt_info[im_id] = parsed
+    return scene_gt_info
+
+
+def load_models_info(path: str | Path) -> dict[int, dict[str, Any]]:
+    """models_info.json -> {obj_id: {"diameter", "min_x", ..., "size_z", ...}} (mm)."""
+    path = Path(path)
+    models_info = _int_keyed(path, load_json(path))
+    for obj_id, info in models_info.items():
+        if "diameter" not in info:
+            raise CnosError(f"{path}: object {obj_id} lacks 'diameter'")
+    return models_info
+
+
+def load_targets(path: str | Path) -> list[dict[str, int]]:
+    """test_targets_bop19.json -> [{"scene_id", "im_id", "obj_id", "inst_count"}, ...] as ints."""
+    path = Path(path)
+    data = load_json(path)
+    if not isinstance(data, list):
+        raise CnosError(f"{path}: expected a JSON list of targets")
+    targets = []
+    for index, entry in enumerate(data):
+        try:
+            targets.append({key: int(entry[key]) for key in ("scene_id", "im_id", "obj_id", "inst_count")})
+        except (KeyError, TypeError, ValueError) as error:
+            raise CnosError(f"{path}: target {index} is malformed ({error!r})") from None
+    return targets
+
+
+def _open_image(path: Path) -> np.ndarray:
+    try:
+        with Image.open(path) as image:
+            return np.asarray(image)
+    except FileNotFoundError:
+        raise CnosError(f"{path}: file not found") from None
+    except OSError as error:
+        raise CnosError(f"{path}: cannot read image ({error})") from None
+
+
+def read_mask(path: str | Path) -> np.ndarray:
+    """A BOP mask PNG -> bool HxW (any non-zero pixel is the object)."""
+    path = Path(path)
+    mask = _open_image(path)
+    if mask.ndim == 3:
+        mask = mask[..., 0]
+    if mask.ndim != 2:
+        raise CnosError(f"{path}: a mask must be a single-channel image, got shape {mask.shape}")
+    return mask > 0
+
+
+def read_depth(path: str | Path, scale: float = 1.0) -> np.ndarray:
+    """A BOP 16-bit depth PNG -> float32 HxW in mm (raw value times `scale`, the image's depth_scale)."""
+    path = Path(path)
+    depth = _open_image(path)
+    if depth.ndim != 2:
+        raise CnosError(f"{path}: depth must be a single-channel image, got shape {depth.shape}")
+    return depth.astype(np.float32) * np.float32(scale)
+
+
+@dataclass(frozen=True)
+class DatasetLayout:
+    """Paths inside a BOP dataset folder for one split, as bop_toolkit's `dataset_params` names them."""
+
+    root: Path
+    split: str = "test"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "root", Path(self.root))
+
+    @property
+    def name(self) -> str:
+        return self.root.name
+
+    @property
+    def split_dir(self) -> Path:
+        return self.root / self.split
+
+    @property
+    def models_dir(self) -> Path:
+        return self.root / "models"
+
+    @property
+    def models_info_path(self) -> Path:
+        return self.models_dir / "models_info.json"
+
+    def model_path(self, obj_id: int) -> Path:
+        return self.models_dir / f"obj_{obj_id:06d}.ply"
+
+    def targets_path(self, name: str = TARGETS_FILE) -> Path:
+        return self.root / name
+
+    def scene_dir(self, scene_id: int) -> Path:
+        return self.split_dir / f"{scene_id:06d}"
+
+    def scene_camera_path(self, scene_id: int) -> Path:
+        return self.scene_dir(scene_id) / "scene_camera.json"
+
+    def scene_gt_path(self, scene_id: int) -> Path:
+        return self.scene_dir(scene_id) / "scene_gt.json"
+
+    def scene_gt_info_path(self, scene_id: int) -> Path:
+        return self.scene_dir(scene_id) / "scene_gt_info.json"
+
+    def rgb_path(self, scene_id: int, im_id: int) -> Path:
+        """The colour image (BOP uses .png for test and .jpg for train_pbr); raises CnosError if none exists."""
+        stem = self.scene_dir(scene_id) / "rgb" / f"{im_id:06d}"
+        for extension in RGB_EXTENSIONS:
+            candidate = stem.with_suffix(extension)
+            if candidate.is_file():
+                return candidate
+        raise CnosError(f"{stem}.png: file not found (also tried {', '.join(RGB_EXTENSIONS[1:])})")
+
+    def depth_path(self, scene_id: int, im_id: int) -> Path:
+        return self.scene_dir(scene_id) / "depth" / f"{im_id:06d}.png"
+
+    def mask_path(self, scene_id: int, im_id: int, gt_id: int) -> Path:
+        return self.scene_dir(scene_id) / "mask" / f"{im_id:06d}_{gt_id:06d}.png"
+
+    def mask_visib_path(self, scene_id: int, im_id: int, gt_id: int) -> Path:
+        return self.scene_dir(scene_id) / "mask_visib" / f"{im_id:06d}_{gt_id:06d}.png"
+
+    def scene_ids(self) -> list[int]:
+        """Scene ids present in the split folder (six-digit subfolders), sorted."""
+        if not self.split_dir.is_dir():
+            raise CnosError(f"{self.split_dir}: split folder not found")
+        return sorted(int(p.name) for p in self.split_dir.iterdir() if p.is_dir() and p.name.isdigit())
