@@ -1,0 +1,120 @@
+"""BOP-format writers shared by template packs and rendered test scenes (JSON entries, models_info, PLY in mm)."""
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+
+def write_json_atomic(path, obj) -> Path:
+    """Write JSON through a temporary sibling and a rename. Top-level dicts get one key per line, as BOP does."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if isinstance(obj, dict):
+        lines = [f"  {json.dumps(str(key))}: {json.dumps(value, sort_keys=True)}" for key, value in obj.items()]
+        text = "{\n" + ",\n".join(lines) + "\n}\n" if lines else "{}\n"
+    else:
+        text = json.dumps(obj, indent=2, sort_keys=True) + "\n"
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+    return path
+
+
+def _flat(matrix) -> list[float]:
+    return [float(x) for x in np.asarray(matrix, dtype=np.float64).ravel()]
+
+
+def scene_camera_entry(K, R_w2c=None, t_w2c=None, depth_scale: float = 1.0) -> dict:
+    """One scene_camera.json entry: cam_K row-major, depth_scale, and the world-to-camera pose in mm if given."""
+    entry = {"cam_K": _flat(K), "depth_scale": float(depth_scale)}
+    if R_w2c is not None:
+        entry["cam_R_w2c"] = _flat(R_w2c)
+        entry["cam_t_w2c"] = _flat(t_w2c)
+    return entry
+
+
+def scene_gt_entry(obj_id: int, R_m2c, t_m2c) -> dict:
+    """One object of a scene_gt.json entry: model-to-camera rotation (row-major) and translation in mm."""
+    return {"obj_id": int(obj_id), "cam_R_m2c": _flat(R_m2c), "cam_t_m2c": _flat(t_m2c)}
+
+
+def mask_bbox(mask) -> list[int]:
+    """[x, y, w, h] of a boolean mask's pixels, [-1, -1, -1, -1] when empty (as bop_toolkit)."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return [-1, -1, -1, -1]
+    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
+
+
+def gt_info_entry(mask_visib, mask_all, valid=None) -> dict:
+    """One scene_gt_info.json entry from the visible mask, the unoccluded mask and the valid-depth mask."""
+    mask_visib, mask_all = np.asarray(mask_visib, bool), np.asarray(mask_all, bool)
+    valid = np.ones_like(mask_all) if valid is None else np.asarray(valid, bool)
+    px_all, px_visib = int(mask_all.sum()), int(mask_visib.sum())
+    return {
+        "bbox_obj": mask_bbox(mask_all),
+        "bbox_visib": mask_bbox(mask_visib),
+        "px_count_all": px_all,
+        "px_count_valid": int((mask_all & valid).sum()),
+        "px_count_visib": px_visib,
+        "visib_fract": float(px_visib / px_all) if px_all else 0.0,
+    }
+
+
+def points_diameter(points) -> float:
+    """Exact largest distance between two points, pruning points that cannot be an endpoint."""
+    points = np.asarray(points, dtype=np.float64)
+    centre = points.mean(axis=0)
+    radii = np.linalg.norm(points - centre, axis=1)
+    far = points[np.argmax(radii)]
+    lower = np.linalg.norm(points - far, axis=1).max()
+    candidates = points[radii >= lower - radii.max()]
+    best = lower
+    for start in range(0, len(candidates), 2048):
+        block = candidates[start:start + 2048]
+        dist2 = ((block[:, None, :] - candidates[None, :, :]) ** 2).sum(axis=2)
+        best = max(best, float(np.sqrt(dist2.max())))
+    return best
+
+
+def models_info_entry(vertices_mm) -> dict:
+    """One models_info.json entry: diameter, min_x/y/z and size_x/y/z in mm."""
+    vertices_mm = np.asarray(vertices_mm, dtype=np.float64)
+    lo, hi = vertices_mm.min(axis=0), vertices_mm.max(axis=0)
+    size = hi - lo
+    return {
+        "diameter": points_diameter(vertices_mm),
+        "min_x": float(lo[0]), "min_y": float(lo[1]), "min_z": float(lo[2]),
+        "size_x": float(size[0]), "size_y": float(size[1]), "size_z": float(size[2]),
+    }
+
+
+def write_ply_mm(path, vertices_mm, triangles, colors=None) -> Path:
+    """Binary little-endian PLY of a triangle mesh in mm, with optional uint8 RGB vertex colours [N, 3]."""
+    path = Path(path)
+    vertices_mm = np.asarray(vertices_mm, dtype=np.float32)
+    triangles = np.asarray(triangles, dtype=np.int32).reshape(-1, 3)
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    header = ["ply", "format binary_little_endian 1.0", "comment units mm",
+              f"element vertex {len(vertices_mm)}", "property float x", "property float y", "property float z"]
+    if colors is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+        header += ["property uchar red", "property uchar green", "property uchar blue"]
+    header += [f"element face {len(triangles)}", "property list uchar int vertex_indices", "end_header"]
+    vertex_rows = np.zeros(len(vertices_mm), dtype=fields)
+    vertex_rows["x"], vertex_rows["y"], vertex_rows["z"] = vertices_mm.T
+    if colors is not None:
+        colors = np.asarray(colors, dtype=np.uint8)
+        vertex_rows["red"], vertex_rows["green"], vertex_rows["blue"] = colors[:, :3].T
+    face_rows = np.zeros(len(triangles), dtype=[("n", "u1"), ("v", "<i4", (3,))])
+    face_rows["n"], face_rows["v"] = 3, triangles
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as handle:
+        handle.write(("\n".join(header) + "\n").encode("ascii"))
+        handle.write(vertex_rows.tobytes())
+        handle.write(face_rows.tobytes())
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,48 @@
+"""Typed onboarding settings, with the CNOS defaults and the render settings tuned for a small CPU."""
+
+from dataclasses import asdict, dataclass
+
+VIEW_COUNTS = {12: 1, 42: 2, 162: 3, 642: 4}
+"""Number of views -> subdivisions of Blender's icosphere."""
+
+UNITS = ("auto", "mm", "m")
+LIGHTINGS = ("studio", "random")
+DEVICES = ("CPU", "GPU")
+
+
+@dataclass
+class OnboardConfig:
+    """How templates are rendered. Defaults: 42 views as in CNOS, render settings tuned by benchmarks/onboarding.py."""
+
+    views: int = 42
+    samples: int = 16
+    resolution: int = 256
+    units: str = "auto"
+    lighting: str = "studio"
+    seed: int = 0
+    device: str = "CPU"
+    depth: bool = True
+    denoise: bool = True
+    adaptive_threshold: float = 0.05
+    max_bounces: int = 3
+    fov_deg: float = 30.0
+    margin: float = 1.02
+
+    def __post_init__(self):
+        if self.views not in VIEW_COUNTS:
+            raise ValueError(f"views must be one of {sorted(VIEW_COUNTS)}, got {self.views}")
+        if self.units not in UNITS:
+            raise ValueError(f"units must be one of {UNITS}, got {self.units!r}")
+        if self.lighting not in LIGHTINGS:
+            raise ValueError(f"lighting must be one of {LIGHTINGS}, got {self.lighting!r}")
+        if self.device not in DEVICES:
+            raise ValueError(f"device must be one of {DEVICES}, got {self.device!r}")
+        if self.samples < 1 or self.resolution < 8:
+            raise ValueError(f"samples must be >= 1 and resolution >= 8, got {self.samples}, {self.resolution}")
+
+    @property
+    def subdivisions(self) -> int:
+        return VIEW_COUNTS[self.views]
+
+    def to_dict(self) -> dict:
+        return asdict(self)
