@@ -7,6 +7,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from .errors import CnosError
+
 TEMPLATE_BACKGROUNDS = ("black",)
 QUERY_BACKGROUNDS = ("mask_after_norm", "black")
 
@@ -29,14 +31,106 @@ class PreprocessConfig:
 
     def __post_init__(self) -> None:
         if self.size < 1:
-            raise ValueError(f"PreprocessConfig.size must be positive, got {self.size}")
+            raise CnosError(f"PreprocessConfig.size must be positive, got {self.size}")
         if self.template_background not in TEMPLATE_BACKGROUNDS:
-            raise ValueError(
+            raise CnosError(
                 f"PreprocessConfig.template_background must be one of {TEMPLATE_BACKGROUNDS}, "
                 f"got {self.template_background!r}"
             )
         if self.query_background not in QUERY_BACKGROUNDS:
-            raise ValueError(
+            raise CnosError(
                 f"PreprocessConfig.query_background must be one of {QUERY_BACKGROUNDS}, "
                 f"got {self.query_background!r}"
             )
+
+
+AGGREGATIONS = ("mean", "median", "max", "mean_top_k")
+SAM_MODEL_TYPES = ("vit_h", "vit_l", "vit_b")
+
+
+@dataclass(frozen=True)
+class MatchingConfig:
+    """CNOS matching: view aggregation, confidence threshold, top N, per-object box NMS IoU."""
+
+    aggregation: str = "mean_top_k"
+    top_k: int = 5
+    threshold: float = 0.15
+    max_detections: int = 100
+    nms_iou: float = 0.25
+
+    def __post_init__(self) -> None:
+        if self.aggregation not in AGGREGATIONS:
+            raise CnosError(f"MatchingConfig.aggregation must be one of {AGGREGATIONS}, got {self.aggregation!r}")
+        if self.top_k < 1 or self.max_detections < 1:
+            raise CnosError(f"MatchingConfig.top_k and max_detections must be >= 1, got {self.top_k}, "
+                             f"{self.max_detections}")
+        if not 0.0 <= self.nms_iou <= 1.0:
+            raise CnosError(f"MatchingConfig.nms_iou must be in [0, 1], got {self.nms_iou}")
+
+
+@dataclass(frozen=True)
+class ProposalFilterConfig:
+    """The reference filter: drop a proposal whose box area <= side_fraction^2 or mask area <= fraction of
+    the image."""
+
+    min_box_side_fraction: float = 0.05
+    min_mask_area_fraction: float = 3e-4
+
+
+@dataclass(frozen=True)
+class SamConfig:
+    """segment-anything's automatic mask generator with the CNOS settings, on the image resized to width 640."""
+
+    model_type: str = "vit_h"
+    points_per_side: int = 32
+    points_per_batch: int = 64
+    pred_iou_thresh: float = 0.88
+    stability_score_thresh: float = 0.97
+    box_nms_thresh: float = 0.7
+    min_mask_region_area: int = 0
+    crop_n_layers: int = 0
+    input_width: int = 640
+
+    def __post_init__(self) -> None:
+        if self.model_type not in SAM_MODEL_TYPES:
+            raise CnosError(f"SamConfig.model_type must be one of {SAM_MODEL_TYPES}, got {self.model_type!r}")
+
+
+@dataclass(frozen=True)
+class FastSamConfig:
+    """FastSAM-x through ultralytics with the CNOS settings (conf 0.25 is the reference code's effective value)."""
+
+    imgsz: int = 640
+    iou: float = 0.9
+    conf: float = 0.25
+    max_det: int = 200
+    retina_masks: bool = True
+
+
+@dataclass(frozen=True)
+class ClassicalConfig:
+    """Weight-free proposals: Felzenszwalb superpixels at several scales, grouped selective-search style.
+
+    scales: Felzenszwalb `scale` values (larger = bigger segments); sigma: its Gaussian pre-smoothing.
+    min_segment_fraction: smallest superpixel, as a fraction of the (resized) image area.
+    max_area_fraction: regions bigger than this fraction of the image are not proposed (background, table).
+    dedupe_iou: a region whose mask IoU with a better one reaches this is dropped.
+    """
+
+    input_width: int = 640
+    scales: tuple[float, ...] = (100.0, 300.0, 1000.0)
+    sigma: float = 0.8
+    min_segment_fraction: float = 2e-4
+    max_area_fraction: float = 0.5
+    max_proposals: int = 200
+    dedupe_iou: float = 0.85
+
+
+@dataclass(frozen=True)
+class SegmenterConfig:
+    """The runtime pipeline after the proposer: proposal filter, crops, descriptors in chunks, matching."""
+
+    matching: MatchingConfig = MatchingConfig()
+    proposal_filter: ProposalFilterConfig = ProposalFilterConfig()
+    preprocess: PreprocessConfig = PreprocessConfig()
+    proposal_chunk: int = 64
