@@ -1,0 +1,79 @@
+"""Write small synthetic template packs (numpy + PIL, no Blender) for runtime tests.
+
+Each view of object k shows a filled rectangle of a known box in the object's colour over black; the mask is
+that rectangle. Poses and intrinsics are known per view, so a reader's output can be checked exactly.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+COLOURS = [(220, 40, 40), (40, 200, 60), (50, 70, 230), (230, 200, 30)]
+
+
+def view_box(obj_index: int, view_id: int, size: int) -> tuple[int, int, int, int]:
+    """The rectangle (x0, y0, x1, y1), end exclusive, drawn in a view: it varies with object and view."""
+    x0 = 4 + 3 * view_id + 2 * obj_index
+    y0 = 6 + 2 * view_id
+    return x0, y0, x0 + size // 2 + 5 * obj_index, y0 + size // 3 + 4 * view_id
+
+
+def view_pose(obj_index: int, view_id: int) -> tuple[np.ndarray, np.ndarray]:
+    angle = 0.3 * view_id + obj_index
+    R = np.array([[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0.0, 0.0, 1.0]])
+    t = np.array([10.0 * obj_index, -5.0 * view_id, 400.0 + view_id])
+    return R, t
+
+
+def view_K(size: int, view_id: int) -> np.ndarray:
+    return np.array([[100.0 + view_id, 0.0, size / 2], [0.0, 100.0 + view_id, size / 2], [0.0, 0.0, 1.0]])
+
+
+def write_pack(root: Path, obj_ids=(1, 2), views: int = 3, size: int = 64) -> Path:
+    """Write a valid pack with `views` views per object into `root`; returns `root`."""
+    root = Path(root)
+    (root / "models").mkdir(parents=True)
+    objects, models_info = [], {}
+    for obj_index, obj_id in enumerate(obj_ids):
+        model = root / "models" / f"obj_{obj_id:06d}.ply"
+        model.write_text("ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
+                         "property float z\nend_header\n0 0 0\n")
+        models_info[str(obj_id)] = {"diameter": 100.0 + obj_id}
+        folder = root / "templates" / f"{obj_id:06d}"
+        (folder / "rgb").mkdir(parents=True)
+        (folder / "mask").mkdir()
+        cameras, scene_gt = {}, {}
+        for view_id in range(views):
+            x0, y0, x1, y1 = view_box(obj_index, view_id, size)
+            rgb = np.zeros((size, size, 3), np.uint8)
+            rgb[y0:y1, x0:x1] = COLOURS[obj_index % len(COLOURS)]
+            mask = np.zeros((size, size), np.uint8)
+            mask[y0:y1, x0:x1] = 255
+            Image.fromarray(rgb).save(folder / "rgb" / f"{view_id:06d}.png")
+            Image.fromarray(mask).save(folder / "mask" / f"{view_id:06d}.png")
+            R, t = view_pose(obj_index, view_id)
+            cameras[str(view_id)] = {"cam_K": view_K(size, view_id).ravel().tolist(), "depth_scale": 1.0}
+            scene_gt[str(view_id)] = [{"obj_id": obj_id, "cam_R_m2c": R.ravel().tolist(),
+                                       "cam_t_m2c": t.tolist()}]
+        (folder / "scene_camera.json").write_text(json.dumps(cameras))
+        (folder / "scene_gt.json").write_text(json.dumps(scene_gt))
+        objects.append({"obj_id": obj_id, "name": f"synthetic_{obj_id}", "model": f"models/obj_{obj_id:06d}.ply",
+                        "source_sha256": "0" * 64, "diameter_mm": 100.0 + obj_id, "views": views})
+    (root / "models" / "models_info.json").write_text(json.dumps(models_info))
+    manifest = {"format": "cnos-template-pack", "version": 1,
+                "created_by": {"tool": "tests", "version": "0"},
+                "viewpoints": {"source": "synthetic", "count": views}, "objects": objects}
+    (root / "pack.json").write_text(json.dumps(manifest, indent=1))
+    return root
+
+
+def edit_manifest(root: Path, edit) -> None:
+    """Apply `edit(manifest_dict)` to pack.json in place."""
+    path = Path(root) / "pack.json"
+    manifest = json.loads(path.read_text())
+    edit(manifest)
+    path.write_text(json.dumps(manifest))

@@ -1,0 +1,139 @@
+"""load_pack: valid packs yield views, masks, poses and K; broken packs are refused naming the first bad path."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from cnos_runtime.errors import CnosError
+from cnos_runtime.pack import load_pack
+from synthetic_pack import COLOURS, edit_manifest, view_box, view_K, view_pose, write_pack
+
+
+@pytest.fixture
+def pack_dir(tmp_path):
+    return write_pack(tmp_path / "pack", obj_ids=(1, 7), views=4, size=64)
+
+
+def test_valid_pack_yields_views_poses_and_K(pack_dir):
+    pack = load_pack(pack_dir)
+    assert pack.obj_ids == [1, 7]
+    for obj_index, obj in enumerate(pack.objects):
+        assert obj.name == f"synthetic_{obj.obj_id}"
+        assert len(obj.views) == 4 and obj.poses.shape == (4, 4, 4) and obj.K.shape == (4, 3, 3)
+        assert obj.rgb_paths[2] == pack_dir / "templates" / f"{obj.obj_id:06d}" / "rgb" / "000002.png"
+        masks = obj.load_masks()
+        rgbs = obj.load_rgbs()
+        assert masks.dtype == bool and masks.shape == (4, 64, 64) and rgbs.shape == (4, 64, 64, 3)
+        for view_id in range(4):
+            x0, y0, x1, y1 = view_box(obj_index, view_id, 64)
+            ys, xs = np.nonzero(masks[view_id])
+            assert (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1) == (x0, y0, x1, y1)
+            assert tuple(rgbs[view_id, y0, x0]) == COLOURS[obj_index] and rgbs[view_id, 0, 0].sum() == 0
+            R, t = view_pose(obj_index, view_id)
+            np.testing.assert_allclose(obj.poses[view_id, :3, :3], R)
+            np.testing.assert_allclose(obj.poses[view_id, :3, 3], t)
+            np.testing.assert_allclose(obj.K[view_id], view_K(64, view_id))
+
+
+def test_accepts_manifest_path_and_minor_version(pack_dir):
+    edit_manifest(pack_dir, lambda m: m.update(version="1.3"))
+    assert load_pack(pack_dir / "pack.json").obj_ids == [1, 7]
+
+
+def test_images_are_read_lazily(pack_dir):
+    pack = load_pack(pack_dir)
+    (pack_dir / "templates" / "000001" / "rgb" / "000001.png").write_bytes(b"")  # broken after loading
+    with pytest.raises(CnosError, match=r"000001/rgb/000001\.png.*empty"):
+        pack.objects[0].load_rgbs()
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("format", "bop-dataset", r"format is 'bop-dataset', expected 'cnos-template-pack'"),
+    ("version", 2, r"version 2 is not supported"),
+    ("version", "two", r"version 'two' is not a version number"),
+    ("objects", [], r"'objects' must be a non-empty list"),
+])
+def test_refuses_unknown_format_or_version(pack_dir, field, value, message):
+    edit_manifest(pack_dir, lambda m: m.update({field: value}))
+    with pytest.raises(CnosError, match=message):
+        load_pack(pack_dir)
+
+
+def test_names_first_missing_view(pack_dir):
+    (pack_dir / "templates" / "000007" / "rgb" / "000003.png").unlink()
+    (pack_dir / "templates" / "000007" / "mask" / "000001.png").unlink()
+    with pytest.raises(CnosError) as error:
+        load_pack(pack_dir)
+    assert str(error.value).startswith(str(pack_dir / "templates" / "000007" / "mask" / "000001.png"))
+    assert "missing" in str(error.value)
+
+
+def test_names_missing_object_folder(pack_dir):
+    for path in sorted((pack_dir / "templates" / "000007").rglob("*"), reverse=True):
+        path.rmdir() if path.is_dir() else path.unlink()
+    (pack_dir / "templates" / "000007").rmdir()
+    with pytest.raises(CnosError, match=r"templates/000007: missing"):
+        load_pack(pack_dir)
+
+
+def test_manifest_listing_more_views_than_exist(pack_dir):
+    edit_manifest(pack_dir, lambda m: m["objects"][0].update(views=5))
+    with pytest.raises(CnosError, match=r"000001/rgb/000004\.png: missing"):
+        load_pack(pack_dir)
+
+
+@pytest.mark.parametrize("model, message", [
+    ("../outside.ply", r"contains '\.\.'"),
+    ("models/../../outside.ply", r"contains '\.\.'"),
+    ("/etc/passwd", r"is absolute"),
+])
+def test_refuses_paths_leaving_the_pack(pack_dir, model, message):
+    (pack_dir.parent / "outside.ply").write_text("ply\n")
+    edit_manifest(pack_dir, lambda m: m["objects"][1].update(model=model))
+    with pytest.raises(CnosError, match=message):
+        load_pack(pack_dir)
+
+
+def test_refuses_symlink_leaving_the_pack(pack_dir):
+    outside = pack_dir.parent / "outside.ply"
+    outside.write_text("ply\n")
+    link = pack_dir / "models" / "link.ply"
+    os.symlink(outside, link)
+    edit_manifest(pack_dir, lambda m: m["objects"][0].update(model="models/link.ply"))
+    with pytest.raises(CnosError, match=r"resolves outside the pack"):
+        load_pack(pack_dir)
+
+
+def test_missing_pose_and_camera_entries(pack_dir):
+    gt_path = pack_dir / "templates" / "000001" / "scene_gt.json"
+    scene_gt = json.loads(gt_path.read_text())
+    del scene_gt["2"]
+    gt_path.write_text(json.dumps(scene_gt))
+    with pytest.raises(CnosError, match=r"scene_gt\.json: no pose of obj_id 1 for view 2"):
+        load_pack(pack_dir)
+
+
+def test_duplicate_obj_id_and_bad_json(pack_dir):
+    edit_manifest(pack_dir, lambda m: m["objects"].append(dict(m["objects"][0])))
+    with pytest.raises(CnosError, match=r"obj_id 1 is listed twice"):
+        load_pack(pack_dir)
+    (pack_dir / "pack.json").write_text("{not json")
+    with pytest.raises(CnosError, match=r"pack\.json: invalid JSON"):
+        load_pack(pack_dir)
+
+
+def test_not_a_pack_folder(tmp_path):
+    with pytest.raises(CnosError, match=r"template pack folder not found"):
+        load_pack(tmp_path / "nope")
+    with pytest.raises(CnosError, match=r"pack\.json: file not found"):
+        load_pack(tmp_path)
+
+
+def test_content_hash_changes_with_any_view(pack_dir):
+    before = load_pack(pack_dir).content_sha256()
+    assert load_pack(pack_dir).content_sha256() == before
+    mask_path = pack_dir / "templates" / "000007" / "mask" / "000002.png"
+    mask_path.write_bytes(mask_path.read_bytes() + b"\0")
+    assert load_pack(pack_dir).content_sha256() != before
