@@ -1,0 +1,108 @@
+"""The panel's settings (per scene), the running job's state (per window manager), and OnboardConfig from them."""
+
+import bpy
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
+
+from ..core.config import DEVICES, LIGHTINGS, UNITS, VIEW_COUNTS, OnboardConfig
+
+DEFAULTS = OnboardConfig()
+"""The paper's and the benchmark's defaults, the single source of every default below."""
+
+SHARED_FIELDS = ("views", "samples", "resolution", "lighting", "device", "output_dir")
+"""Settings that the add-on preferences hold defaults for."""
+
+
+def _enum_items(values) -> list[tuple[str, str, str]]:
+    return [(str(value), str(value), "") for value in values]
+
+
+def shared_annotations() -> dict:
+    """Property definitions shared by the preferences and the scene settings (one definition each)."""
+    return {
+        "views": EnumProperty(
+            name="Views", description="Viewpoints on the icosphere's vertices (42 is the CNOS default)",
+            items=[(str(n), str(n), f"Icosphere with {s} subdivisions") for n, s in VIEW_COUNTS.items()],
+            default=str(DEFAULTS.views)),
+        "samples": IntProperty(name="Samples", description="Cycles samples per view", min=1, soft_max=1024,
+                               default=DEFAULTS.samples),
+        "resolution": IntProperty(name="Resolution", description="Template width and height in pixels",
+                                  min=8, soft_max=1024, default=DEFAULTS.resolution, subtype="PIXEL"),
+        "lighting": EnumProperty(name="Lighting", description="studio: soft key light with the camera, fill "
+                                 "and ambient; random: seeded random lights", items=_enum_items(LIGHTINGS),
+                                 default=DEFAULTS.lighting),
+        "device": EnumProperty(name="Device", description="Cycles device (GPU falls back to CPU when absent)",
+                               items=_enum_items(DEVICES), default=DEFAULTS.device),
+        "output_dir": StringProperty(name="Output", description="Template pack folder (created or updated)",
+                                     subtype="DIR_PATH", default="//cnos_pack"),
+    }
+
+
+class CNOS_PG_settings(bpy.types.PropertyGroup):
+    """What to onboard and how: shown in the 3D View sidebar's CNOS tab."""
+
+    __annotations__ = {
+        "source": EnumProperty(name="Source", items=[
+            ("SELECTED", "Selected", "The selected mesh objects"),
+            ("FOLDER", "Folder", "Every model file in a folder")], default="SELECTED"),
+        "models_dir": StringProperty(name="Models", description="Folder of PLY/OBJ/glTF/STL models",
+                                     subtype="DIR_PATH"),
+        "obj_ids": StringProperty(name="Object ids", description="BOP obj_id per model, e.g. \"1 2 5\" "
+                                  "(empty: numbered from 1)"),
+        **shared_annotations(),
+        "units": EnumProperty(name="Units", description="Model file units (auto decides by size)",
+                              items=_enum_items(UNITS), default=DEFAULTS.units),
+        "seed": IntProperty(name="Seed", description="Seed of the random lighting", min=0, default=DEFAULTS.seed),
+        "depth": BoolProperty(name="Depth", description="Also write depth maps (EXR, mm)", default=DEFAULTS.depth),
+        "defaults_applied": BoolProperty(default=False, options={"HIDDEN"}),
+    }
+
+
+class CNOS_PG_job(bpy.types.PropertyGroup):
+    """Progress of the running template render, for the panel."""
+
+    __annotations__ = {
+        "running": BoolProperty(default=False),
+        "progress": FloatProperty(min=0.0, max=1.0, default=0.0, subtype="FACTOR"),
+        "message": StringProperty(),
+    }
+
+
+def onboard_config(settings) -> OnboardConfig:
+    """The OnboardConfig the settings describe (raises ValueError on a bad combination)."""
+    return OnboardConfig(views=int(settings.views), samples=settings.samples, resolution=settings.resolution,
+                         units=settings.units, lighting=settings.lighting, seed=settings.seed,
+                         device=settings.device, depth=settings.depth)
+
+
+def parse_obj_ids(text: str, count: int) -> list[int] | None:
+    """"1 2 5" or "1, 2, 5" -> [1, 2, 5]; empty -> None. Raises ValueError unless there is one id per model."""
+    fields = text.replace(",", " ").split()
+    if not fields:
+        return None
+    try:
+        ids = [int(field) for field in fields]
+    except ValueError:
+        raise ValueError(f"object ids must be integers, got {text!r}") from None
+    if len(ids) != count or len(set(ids)) != count or min(ids) < 1:
+        raise ValueError(f"need {count} distinct positive object ids (one per model), got {text!r}")
+    return ids
+
+
+def apply_preferences(settings, preferences) -> None:
+    """Copy the preferences' defaults into the scene settings."""
+    for name in SHARED_FIELDS:
+        setattr(settings, name, getattr(preferences, name))
+    settings.defaults_applied = True
+
+
+CLASSES = (CNOS_PG_settings, CNOS_PG_job)
+
+
+def register() -> None:
+    bpy.types.Scene.cnos = PointerProperty(type=CNOS_PG_settings)
+    bpy.types.WindowManager.cnos_job = PointerProperty(type=CNOS_PG_job)
+
+
+def unregister() -> None:
+    del bpy.types.WindowManager.cnos_job
+    del bpy.types.Scene.cnos
