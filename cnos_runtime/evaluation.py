@@ -1,0 +1,253 @@
+"""COCO AP of BOP 2D segmentation/detection results, computed as bop_toolkit's `eval_bop22_coco.py`.
+
+- GT per target image from `mask_visib` (area = visible pixels); bbox = box of the amodal `mask`;
+  GT with `visib_fract < 0.1` carries `ignore` (a detection on it is neither a hit nor a false positive).
+- Stock pycocotools overwrites `ignore` with `iscrowd` in `COCOeval._prepare`; bop_toolkit evaluates with a
+  fork that keeps it. `BopCOCOeval` is that fix as a subclass.
+- Only images listed in the targets file are evaluated; at most 100 detections per image (top scores).
+- Results are checked like bop_toolkit's `check_coco_results`: keys and types, valid RLE, known obj ids and
+  one `time` per image.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import io
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image
+from pycocotools import mask as mask_utils
+from pycocotools.coco import COCO
+from pycocotools.cocoeval import COCOeval
+
+from . import bop_io
+from .errors import CnosError
+
+STAT_NAMES = ("AP", "AP50", "AP75", "AP_small", "AP_medium", "AP_large",
+              "AR1", "AR10", "AR100", "AR_small", "AR_medium", "AR_large")
+TIME_TOLERANCE_S = 0.001  # bop_toolkit's check_consistent_timings
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    """bop_toolkit's settings for the BOP 2D segmentation/detection tasks."""
+
+    ann_type: str = "segm"  # "segm" or "bbox" (amodal boxes)
+    min_visib_fract: float = 0.1  # GT less visible than this is ignored
+    max_detections_per_image: int = 100
+    targets_filename: str = bop_io.TARGETS_FILE
+
+
+@dataclass
+class EvaluationReport:
+    """The twelve COCO figures, AP per object (None without GT) and bookkeeping counts."""
+
+    stats: dict[str, float]
+    per_object_ap: dict[int, float | None]
+    average_time_per_image: float
+    counts: dict[str, int] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {**self.stats, "per_object_AP": {str(k): v for k, v in self.per_object_ap.items()},
+                "average_time_per_image": self.average_time_per_image, "counts": self.counts}
+
+
+class BopCOCOeval(COCOeval):
+    """COCOeval that keeps the GT `ignore` flag (stock `_prepare` replaces it by `iscrowd`).
+
+    Same behaviour as the pycocotools fork bop_toolkit requires (COCOAPI_ISCROWD_AS_IGNORE=0).
+    """
+
+    def __init__(self, coco_gt: COCO, coco_dt: COCO, iou_type: str = "segm"):
+        super().__init__(coco_gt, coco_dt, iou_type)
+        self._gt_ignore = {ann_id: int(bool(ann.get("ignore", 0))) for ann_id, ann in coco_gt.anns.items()}
+
+    def _prepare(self) -> None:
+        super()._prepare()
+        for gts in self._gts.values():
+            for gt in gts:
+                gt["ignore"] = self._gt_ignore[gt["id"]]
+
+
+def _rle(mask: np.ndarray) -> dict:
+    return mask_utils.encode(np.asfortranarray(mask.astype(np.uint8)))
+
+
+def build_ground_truth(layout: bop_io.DatasetLayout, targets: list[dict], obj_ids: list[int],
+                       config: EvaluationConfig = EvaluationConfig()) -> tuple[dict, dict[tuple[int, int], int]]:
+    """COCO GT dict for the target images and the map (scene_id, im_id) -> COCO image id."""
+    images, annotations = [], []
+    image_ids: dict[tuple[int, int], int] = {}
+    target_images = sorted({(t["scene_id"], t["im_id"]) for t in targets})
+    by_scene: dict[int, list[int]] = defaultdict(list)
+    for scene_id, im_id in target_images:
+        by_scene[scene_id].append(im_id)
+    for scene_id, im_ids in by_scene.items():
+        scene_gt = bop_io.load_scene_gt(layout.scene_gt_path(scene_id))
+        scene_gt_info = bop_io.load_scene_gt_info(layout.scene_gt_info_path(scene_id))
+        for im_id in im_ids:
+            if im_id not in scene_gt or im_id not in scene_gt_info:
+                missing = layout.scene_gt_path(scene_id) if im_id not in scene_gt else layout.scene_gt_info_path(scene_id)
+                raise CnosError(f"{missing}: no entry for target image {im_id}")
+            image_id = len(images)
+            image_ids[scene_id, im_id] = image_id
+            if len(scene_gt[im_id]) != len(scene_gt_info[im_id]):
+                raise CnosError(f"{layout.scene_gt_info_path(scene_id)}: image {im_id} has "
+                                f"{len(scene_gt_info[im_id])} entries, scene_gt.json has {len(scene_gt[im_id])}")
+            height = width = None
+            for gt_id, (gt, info) in enumerate(zip(scene_gt[im_id], scene_gt_info[im_id])):
+                visible = bop_io.read_mask(layout.mask_visib_path(scene_id, im_id, gt_id))
+                amodal = bop_io.read_mask(layout.mask_path(scene_id, im_id, gt_id))
+                height, width = visible.shape
+                if not visible.any() or not amodal.any():  # bop_toolkit skips empty masks
+                    continue
+                annotations.append({
+                    "id": len(annotations) + 1, "image_id": image_id, "category_id": gt["obj_id"],
+                    "iscrowd": 0, "area": int(visible.sum()), "segmentation": _rle(visible),
+                    "bbox": [float(v) for v in mask_utils.toBbox(_rle(amodal))],
+                    "ignore": int(info["visib_fract"] < config.min_visib_fract),
+                })
+            if height is None:  # an image without instances: take its size from the colour image
+                height, width = _image_size(layout.rgb_path(scene_id, im_id))
+            images.append({"id": image_id, "width": int(width), "height": int(height)})
+    categories = [{"id": obj_id, "name": str(obj_id)} for obj_id in obj_ids]
+    return {"images": images, "annotations": annotations, "categories": categories}, image_ids
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    with Image.open(path) as image:
+        return image.height, image.width
+
+
+def check_results(results: Any, source: str | Path, known_obj_ids: set[int], ann_type: str = "segm",
+                  image_sizes: dict[tuple[int, int], tuple[int, int]] | None = None) -> None:
+    """Raise CnosError naming `source` and the first problem, as bop_toolkit's check_coco_results would."""
+    if not isinstance(results, list) or not results:
+        raise CnosError(f"{source}: results must be a non-empty JSON list")
+    times: dict[tuple[int, int], float] = {}
+    for index, result in enumerate(results):
+        where = f"{source}: result {index}"
+        if not isinstance(result, dict):
+            raise CnosError(f"{where} is not an object")
+        for key in ("scene_id", "image_id", "category_id", "score", "time"):
+            if key not in result:
+                raise CnosError(f"{where} lacks '{key}'")
+        for key in ("scene_id", "image_id", "category_id"):
+            if not isinstance(result[key], int) or isinstance(result[key], bool):
+                raise CnosError(f"{where}: '{key}' must be an integer, got {result[key]!r}")
+        if not isinstance(result["score"], (int, float)) or not np.isfinite(result["score"]):
+            raise CnosError(f"{where}: 'score' must be a finite number, got {result['score']!r}")
+        if result["category_id"] not in known_obj_ids:
+            raise CnosError(f"{where}: unknown obj id {result['category_id']} "
+                            f"(dataset objects: {sorted(known_obj_ids)})")
+        key = (result["scene_id"], result["image_id"])
+        if key in times and abs(times[key] - result["time"]) > TIME_TOLERANCE_S:
+            raise CnosError(f"{where}: time {result['time']} differs from {times[key]} for scene "
+                            f"{key[0]} image {key[1]}; BOP requires one time per image")
+        times.setdefault(key, result["time"])
+        if ann_type == "bbox":
+            bbox = result.get("bbox")
+            if not isinstance(bbox, list) or len(bbox) != 4 or bbox[2] < 0 or bbox[3] < 0:
+                raise CnosError(f"{where}: 'bbox' must be [x, y, w, h] with w, h >= 0")
+        else:
+            size = (image_sizes or {}).get(key)
+            _check_rle(result.get("segmentation"), where, size)
+
+
+def _check_rle(rle: Any, where: str, image_size: tuple[int, int] | None) -> None:
+    if not isinstance(rle, dict) or "counts" not in rle or "size" not in rle:
+        raise CnosError(f"{where}: 'segmentation' must be an RLE {{'counts', 'size'}}")
+    size = rle["size"]
+    if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
+        raise CnosError(f"{where}: RLE size must be [H, W], got {size!r}")
+    if image_size is not None and tuple(size) != tuple(image_size):
+        raise CnosError(f"{where}: RLE size {size} differs from the image size {list(image_size)}")
+    counts = rle["counts"]
+    if isinstance(counts, list):
+        if not all(isinstance(c, int) and c >= 0 for c in counts):
+            raise CnosError(f"{where}: RLE counts must be non-negative integers")
+        if sum(counts) != size[0] * size[1]:
+            raise CnosError(f"{where}: RLE counts sum to {sum(counts)}, not H*W = {size[0] * size[1]}")
+    elif isinstance(counts, str):
+        try:
+            mask_utils.area({"counts": counts.encode(), "size": size})
+        except Exception as error:  # pycocotools raises plain exceptions on corrupt strings
+            raise CnosError(f"{where}: compressed RLE does not decode ({error})") from None
+    else:
+        raise CnosError(f"{where}: RLE counts must be a list or a compressed string")
+
+
+def keep_top_detections(results: list[dict], max_per_image: int) -> list[dict]:
+    """The `max_per_image` highest-scoring results of each image (bop_toolkit's max_num_estimates_per_image)."""
+    per_image: dict[tuple[int, int], list[dict]] = defaultdict(list)
+    for result in results:
+        per_image[result["scene_id"], result["image_id"]].append(result)
+    kept = []
+    for image_results in per_image.values():
+        kept.extend(sorted(image_results, key=lambda r: r["score"], reverse=True)[:max_per_image])
+    return kept
+
+
+def average_time(results: list[dict]) -> float:
+    """Mean time per image as bop_toolkit reports it; -1 when any time is negative (not available)."""
+    times = {(r["scene_id"], r["image_id"]): float(r["time"]) for r in results}
+    if any(t < 0 for t in times.values()):
+        return -1.0
+    return float(np.mean(list(times.values())))
+
+
+def coco_evaluate(coco_gt_dict: dict, detections: list[dict], ann_type: str,
+                  evaluator: type[COCOeval] = BopCOCOeval) -> tuple[dict[str, float], dict[int, float | None]]:
+    """Run (Bop)COCOeval quietly; return the 12 summary stats and AP per category (None without GT)."""
+    with contextlib.redirect_stdout(io.StringIO()):
+        coco_gt = COCO()
+        coco_gt.dataset = copy.deepcopy(coco_gt_dict)
+        coco_gt.createIndex()
+        if not detections:
+            raise CnosError("no detection left to evaluate in the target images")
+        coco_dt = coco_gt.loadRes(copy.deepcopy(detections))
+        coco_eval = evaluator(coco_gt, coco_dt, ann_type)
+        coco_eval.params.imgIds = sorted(coco_gt.getImgIds())
+        coco_eval.evaluate()
+        coco_eval.accumulate()
+        coco_eval.summarize()
+    stats = {name: float(value) for name, value in zip(STAT_NAMES, coco_eval.stats)}
+    # precision: [IoU thresholds, recall thresholds, categories, area ranges, max dets]; area 'all', 100 dets
+    precision = coco_eval.eval["precision"][:, :, :, 0, -1]
+    per_category = {}
+    for k, cat_id in enumerate(coco_eval.params.catIds):
+        values = precision[:, :, k]
+        values = values[values > -1]
+        per_category[int(cat_id)] = float(values.mean()) if values.size else None
+    return stats, per_category
+
+
+def evaluate(results_path: str | Path, dataset_root: str | Path, split: str = "test",
+             config: EvaluationConfig = EvaluationConfig()) -> EvaluationReport:
+    """Evaluate a BOP results JSON against a BOP dataset as bop_toolkit's eval_bop22_coco.py does."""
+    if config.ann_type not in ("segm", "bbox"):
+        raise CnosError(f"unknown annotation type {config.ann_type!r} (use 'segm' or 'bbox')")
+    layout = bop_io.DatasetLayout(dataset_root, split)
+    obj_ids = sorted(bop_io.load_models_info(layout.models_info_path))
+    targets = bop_io.load_targets(layout.targets_path(config.targets_filename))
+    coco_gt_dict, image_ids = build_ground_truth(layout, targets, obj_ids, config)
+    images = coco_gt_dict["images"]
+    sizes = {key: (images[i]["height"], images[i]["width"]) for key, i in image_ids.items()}
+    results = bop_io.load_json(results_path)
+    check_results(results, results_path, set(obj_ids), config.ann_type, sizes)
+    in_targets = [r for r in results if (r["scene_id"], r["image_id"]) in image_ids]
+    kept = keep_top_detections(in_targets, config.max_detections_per_image)
+    detections = [{**r, "image_id": image_ids[r["scene_id"], r["image_id"]]} for r in kept]
+    if config.ann_type == "segm":  # loadRes derives boxes/areas from what is present, as in bop_toolkit
+        detections = [d for d in detections if d.get("segmentation")]
+    stats, per_object = coco_evaluate(coco_gt_dict, detections, config.ann_type)
+    annotations = coco_gt_dict["annotations"]
+    counts = {"images": len(image_ids), "gt": len(annotations),
+              "gt_ignored": sum(a["ignore"] for a in annotations), "results": len(results),
+              "results_in_targets": len(in_targets), "results_evaluated": len(detections)}
+    return EvaluationReport(stats, per_object, average_time(results), counts)

@@ -1,0 +1,44 @@
+"""Figures of evaluation results: a bar chart of AP per object, written atomically."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+
+def plot_ap_per_object(per_object_ap: dict[int, float | None], mean_ap: float, path: str | Path,
+                       title: str = "") -> Path:
+    """Bar chart of AP per object id (objects without GT shown as 'no GT'), mean AP as a line."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    obj_ids = sorted(per_object_ap)
+    values = [per_object_ap[i] if per_object_ap[i] is not None else 0.0 for i in obj_ids]
+    figure, axes = plt.subplots(figsize=(max(4.0, 0.5 * len(obj_ids) + 2), 3.5), dpi=100)
+    bars = axes.bar([str(i) for i in obj_ids], values, color="tab:blue")
+    for bar, obj_id in zip(bars, obj_ids):
+        label = "no GT" if per_object_ap[obj_id] is None else f"{per_object_ap[obj_id]:.2f}"
+        axes.annotate(label, (bar.get_x() + bar.get_width() / 2, bar.get_height()), ha="center",
+                      va="bottom", fontsize=8)
+    axes.axhline(mean_ap, color="tab:red", linestyle="--", label=f"mean AP {mean_ap:.3f}")
+    axes.set_ylim(0, 1.05)
+    axes.set_xlabel("object id")
+    axes.set_ylabel("AP (IoU 0.50:0.95)")
+    axes.set_title(title)
+    axes.legend(loc="upper right", fontsize=8)
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temp_name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
+    os.close(handle)
+    try:
+        figure.savefig(temp_name, format="png")
+        os.replace(temp_name, path)
+    except BaseException:
+        Path(temp_name).unlink(missing_ok=True)
+        raise
+    finally:
+        plt.close(figure)
+    return path
