@@ -1,0 +1,140 @@
+"""Crops as the CNOS reference: tight mask box, longest side 224 (nearest), centred zero padding, ImageNet
+normalisation; templates black before normalisation, proposals masked after it (or black, as an option)."""
+
+import numpy as np
+import pytest
+import torch
+
+from cnos_runtime.config import PreprocessConfig
+from cnos_runtime.errors import CnosError
+from cnos_runtime.preprocess import IMAGENET_MEAN, IMAGENET_STD, crop_proposals, crop_templates, mask_boxes
+
+MEAN = np.array(IMAGENET_MEAN).reshape(3, 1, 1)
+STD = np.array(IMAGENET_STD).reshape(3, 1, 1)
+NORMALISED_BLACK = (0 - MEAN) / STD
+
+
+def normalised(colour):
+    return (np.asarray(colour, float).reshape(3, 1, 1) / 255 - MEAN) / STD
+
+
+def rectangle_scene(box, colour, size=(64, 80), fill_outside=(0, 0, 0)):
+    x0, y0, x1, y1 = box
+    image = np.empty(size + (3,), np.uint8)
+    image[:] = fill_outside
+    image[y0:y1, x0:x1] = colour
+    mask = np.zeros(size, bool)
+    mask[y0:y1, x0:x1] = True
+    return image, mask
+
+
+def test_mask_boxes_are_tight_and_end_exclusive():
+    masks = np.zeros((2, 30, 40), bool)
+    masks[0, 3:9, 5:25] = True
+    masks[1, 29, 0] = True
+    masks[1, 10, 39] = True
+    np.testing.assert_array_equal(mask_boxes(masks), [[5, 3, 25, 9], [0, 10, 40, 30]])
+
+
+def test_wide_template_is_scaled_and_padded_top_and_bottom():
+    # Box 20 wide x 10 high -> scale 11.2 -> 224 x 112, padded by 56 rows above and below.
+    image, mask = rectangle_scene((30, 40, 50, 50), (200, 100, 50))
+    crop = crop_templates(image[None], mask[None])[0].numpy()
+    assert crop.shape == (3, 224, 224) and crop.dtype == np.float32
+    expected = np.broadcast_to(NORMALISED_BLACK, (3, 224, 224)).copy()
+    expected[:, 56:168, :] = normalised((200, 100, 50))
+    np.testing.assert_allclose(crop, expected, atol=1e-6)
+
+
+def test_tall_proposal_is_padded_left_and_right_with_zero():
+    # Box 7 wide x 28 high -> scale 8 -> 56 x 224, padded by 84 columns on each side.
+    image, mask = rectangle_scene((10, 2, 17, 30), (10, 250, 128), fill_outside=(255, 255, 255))
+    crop = crop_proposals(image, mask[None])[0].numpy()
+    expected = np.zeros((3, 224, 224))
+    expected[:, :, 84:140] = normalised((10, 250, 128))
+    np.testing.assert_allclose(crop, expected, atol=1e-6)
+
+
+def test_nearest_resize_keeps_pixel_blocks():
+    # A 28x28 box scales by exactly 8: every source pixel becomes an 8x8 block.
+    rng = np.random.default_rng(1)
+    image = rng.integers(0, 256, (40, 40, 3), dtype=np.uint8)
+    mask = np.zeros((40, 40), bool)
+    mask[5:33, 9:37] = True
+    crop = crop_templates(image[None], mask[None])[0].numpy()
+    source = image[5:33, 9:37].transpose(2, 0, 1).astype(float) / 255
+    expected = (np.kron(source, np.ones((1, 8, 8))) - MEAN) / STD
+    np.testing.assert_allclose(crop, expected, atol=1e-5)
+
+
+def disc_scene():
+    """A uniformly grey image with a disc mask: only the mask decides what is background."""
+    image = np.full((50, 50, 3), 90, np.uint8)
+    yy, xx = np.mgrid[:50, :50]
+    mask = (yy - 25) ** 2 + (xx - 25) ** 2 <= 14 ** 2  # box 11..40 -> 29 px wide
+    return image, mask
+
+
+def expected_disc_layout():
+    """Which 224x224 output pixels fall inside the disc (nearest resize of the cropped mask)."""
+    _, mask = disc_scene()
+    region = torch.from_numpy(mask[11:40, 11:40]).float()[None, None]
+    return torch.nn.functional.interpolate(region, size=(224, 224), mode="nearest")[0, 0].numpy() > 0
+
+
+def test_template_background_is_black_before_normalisation():
+    image, mask = disc_scene()
+    crop = crop_templates(image[None], mask[None])[0].numpy()
+    inside = expected_disc_layout()
+    assert np.allclose(crop[:, inside], normalised((90,) * 3)[:, 0])
+    assert np.allclose(crop[:, ~inside], NORMALISED_BLACK[:, 0])
+
+
+@pytest.mark.parametrize("background", ["mask_after_norm", "black"])
+def test_proposal_background_options(background):
+    image, mask = disc_scene()
+    crop = crop_proposals(image, mask[None], PreprocessConfig(query_background=background))[0].numpy()
+    inside = expected_disc_layout()
+    assert np.allclose(crop[:, inside], normalised((90,) * 3)[:, 0])
+    outside = crop[:, ~inside]
+    if background == "mask_after_norm":
+        assert np.all(outside == 0.0)
+    else:
+        assert np.allclose(outside, NORMALISED_BLACK[:, 0])
+
+
+def test_each_proposal_gets_its_own_box():
+    image = np.zeros((60, 60, 3), np.uint8)
+    image[0:10, 0:10] = (255, 0, 0)
+    image[30:60, 40:50] = (0, 0, 255)
+    masks = np.zeros((2, 60, 60), bool)
+    masks[0, 0:10, 0:10] = True
+    masks[1, 30:60, 40:50] = True
+    crops = crop_proposals(image, masks).numpy()
+    assert crops.shape == (2, 3, 224, 224)
+    np.testing.assert_allclose(crops[0], np.broadcast_to(normalised((255, 0, 0)), (3, 224, 224)), atol=1e-6)
+    blue = crops[1]
+    # 10 x 30 box -> 75 x 224 (rounded), centred: columns 74..148 hold blue, the rest is 0.
+    np.testing.assert_allclose(blue[:, :, 74:149], np.broadcast_to(normalised((0, 0, 255)), (3, 224, 75)), atol=1e-6)
+    assert np.all(blue[:, :, :74] == 0) and np.all(blue[:, :, 149:] == 0)
+
+
+def test_custom_size():
+    image, mask = rectangle_scene((0, 0, 8, 8), (1, 2, 3))
+    assert crop_proposals(image, mask[None], PreprocessConfig(size=32)).shape == (1, 3, 32, 32)
+
+
+def test_zero_proposals_give_an_empty_batch():
+    assert crop_proposals(np.zeros((5, 5, 3), np.uint8), np.zeros((0, 5, 5), bool)).shape == (0, 3, 224, 224)
+
+
+def test_bad_inputs_raise_cnos_error():
+    image, mask = rectangle_scene((0, 0, 8, 8), (1, 2, 3))
+    with pytest.raises(CnosError, match="mask 1 is empty"):
+        crop_proposals(image, np.stack([mask, np.zeros_like(mask)]))
+    with pytest.raises(CnosError, match="do not match"):
+        crop_proposals(image, mask[None, :10])
+    with pytest.raises(CnosError, match="uint8"):
+        crop_templates(image[None].astype(np.float32), mask[None])
+    with pytest.raises(CnosError, match="query_background"):
+        PreprocessConfig(query_background="grey")
