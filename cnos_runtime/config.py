@@ -113,6 +113,7 @@ class ClassicalConfig:
 
     scales: Felzenszwalb `scale` values (larger = bigger segments); sigma: its Gaussian pre-smoothing.
     min_segment_fraction: smallest superpixel, as a fraction of the (resized) image area.
+    min_area_fraction: regions smaller than this fraction of the image are not proposed.
     max_area_fraction: regions bigger than this fraction of the image are not proposed (background, table).
     dedupe_iou: a region whose mask IoU with a better one reaches this is dropped.
     """
@@ -121,6 +122,7 @@ class ClassicalConfig:
     scales: tuple[float, ...] = (100.0, 300.0, 1000.0)
     sigma: float = 0.8
     min_segment_fraction: float = 2e-4
+    min_area_fraction: float = 1e-3
     max_area_fraction: float = 0.5
     max_proposals: int = 200
     dedupe_iou: float = 0.85
