@@ -1,0 +1,158 @@
+"""Minimal OpenEXR scanline reader/writer in numpy, so Blender's own Python needs no OpenEXR module.
+
+Reads single- and multi-part scanline files (Blender 4.2 writes one part, 5.0 one part per pass) with
+NONE, ZIPS or ZIP compression; writes single-part ZIP files (the pack's float32 "Z" depth maps).
+"""
+
+import os
+import struct
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+from .errors import OnboardingError
+
+MAGIC = 20000630
+MULTIPART_FLAG = 0x1000
+LINES_PER_BLOCK = {0: 1, 2: 1, 3: 16}
+PIXEL_DTYPES = {0: np.dtype("<u4"), 1: np.dtype("<f2"), 2: np.dtype("<f4")}
+FLOAT = 2
+ZIP = 3
+
+
+def _read_cstring(data: bytes, pos: int) -> tuple[str, int]:
+    end = data.index(b"\0", pos)
+    return data[pos:end].decode("latin-1"), end + 1
+
+
+def _parse_channels(value: bytes) -> list[tuple[str, int]]:
+    channels, pos = [], 0
+    while value[pos] != 0:
+        name, pos = _read_cstring(value, pos)
+        pixel_type = struct.unpack_from("<i", value, pos)[0]
+        channels.append((name, pixel_type))
+        pos += 16
+    return channels
+
+
+def _read_header(data: bytes, pos: int) -> tuple[dict, int]:
+    header = {}
+    while data[pos] != 0:
+        name, pos = _read_cstring(data, pos)
+        _kind, pos = _read_cstring(data, pos)
+        size = struct.unpack_from("<i", data, pos)[0]
+        header[name] = data[pos + 4:pos + 4 + size]
+        pos += 4 + size
+    return header, pos + 1
+
+
+def _unzip(payload: bytes, raw_size: int) -> bytes:
+    if len(payload) == raw_size:
+        return payload
+    predicted = np.frombuffer(zlib.decompress(payload), dtype=np.uint8)
+    steps = predicted.astype(np.int64) - 128
+    steps[0] = predicted[0]
+    interleaved = (np.cumsum(steps) % 256).astype(np.uint8)
+    half = (len(interleaved) + 1) // 2
+    raw = np.empty_like(interleaved)
+    raw[0::2], raw[1::2] = interleaved[:half], interleaved[half:]
+    return raw.tobytes()
+
+
+def _zip(raw: bytes) -> bytes:
+    data = np.frombuffer(raw, dtype=np.uint8)
+    interleaved = np.concatenate([data[0::2], data[1::2]]).astype(np.int16)
+    predicted = np.empty_like(interleaved)
+    predicted[0] = interleaved[0]
+    predicted[1:] = (np.diff(interleaved) + 128) & 0xFF
+    packed = zlib.compress(predicted.astype(np.uint8).tobytes(), 6)
+    return packed if len(packed) < len(raw) else raw
+
+
+def read_exr(path) -> dict[str, np.ndarray]:
+    """All channels of a scanline EXR as float32 HxW arrays keyed by full name, e.g. "ViewLayer.Depth.Z"."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as error:
+        raise OnboardingError(f"{path}: cannot read EXR ({error.strerror})") from error
+    if len(data) < 8 or struct.unpack_from("<i", data, 0)[0] != MAGIC:
+        raise OnboardingError(f"{path}: not an OpenEXR file")
+    multipart = bool(struct.unpack_from("<i", data, 4)[0] & MULTIPART_FLAG)
+    headers, pos = [], 8
+    while True:
+        header, pos = _read_header(data, pos)
+        headers.append(header)
+        if not multipart or data[pos] == 0:
+            pos += 1 if multipart else 0
+            break
+    parts = []
+    for header in headers:
+        compression = header["compression"][0]
+        if compression not in LINES_PER_BLOCK:
+            raise OnboardingError(f"{path}: EXR compression {compression} is not supported (use NONE or ZIP)")
+        x0, y0, x1, y1 = struct.unpack("<4i", header["dataWindow"])
+        width, height = x1 - x0 + 1, y1 - y0 + 1
+        lines = LINES_PER_BLOCK[compression]
+        chunks = struct.unpack("<i", header["chunkCount"])[0] if "chunkCount" in header else -(-height // lines)
+        offsets = np.frombuffer(data, dtype="<u8", count=chunks, offset=pos)
+        pos += 8 * chunks
+        parts.append((header, width, height, y0, lines, offsets))
+    channels = {}
+    for header, width, height, y0, lines, offsets in parts:
+        layout = _parse_channels(header["channels"])
+        planes = {name: np.zeros((height, width), dtype=np.float32) for name, _ in layout}
+        for offset in offsets:
+            at = int(offset) + (4 if multipart else 0)
+            y, size = struct.unpack_from("<2i", data, at)
+            rows = min(lines, y0 + height - y)
+            row_bytes = sum(PIXEL_DTYPES[kind].itemsize for _, kind in layout) * width
+            raw = _unzip(data[at + 8:at + 8 + size], rows * row_bytes)
+            cursor = 0
+            for row in range(rows):
+                for name, kind in layout:
+                    dtype = PIXEL_DTYPES[kind]
+                    planes[name][y - y0 + row] = np.frombuffer(raw, dtype=dtype, count=width, offset=cursor)
+                    cursor += dtype.itemsize * width
+        prefix = header["name"].rstrip(b"\0").decode("latin-1") if multipart and "name" in header else ""
+        for name, plane in planes.items():
+            full = name if not prefix or name.startswith(prefix) else f"{prefix}.{name}"
+            channels[full] = plane
+    return channels
+
+
+def _attribute(name: str, kind: str, value: bytes) -> bytes:
+    return name.encode() + b"\0" + kind.encode() + b"\0" + struct.pack("<i", len(value)) + value
+
+
+def write_depth_exr(path, depth) -> Path:
+    """Write a float32 HxW map as a single-channel "Z" ZIP-compressed EXR, atomically."""
+    path = Path(path)
+    depth = np.ascontiguousarray(depth, dtype="<f4")
+    height, width = depth.shape
+    box = struct.pack("<4i", 0, 0, width - 1, height - 1)
+    header = b"".join([
+        _attribute("channels", "chlist", b"Z\0" + struct.pack("<iB3xii", FLOAT, 0, 1, 1) + b"\0"),
+        _attribute("compression", "compression", bytes([ZIP])),
+        _attribute("dataWindow", "box2i", box),
+        _attribute("displayWindow", "box2i", box),
+        _attribute("lineOrder", "lineOrder", b"\0"),
+        _attribute("pixelAspectRatio", "float", struct.pack("<f", 1.0)),
+        _attribute("screenWindowCenter", "v2f", struct.pack("<2f", 0.0, 0.0)),
+        _attribute("screenWindowWidth", "float", struct.pack("<f", 1.0)),
+    ]) + b"\0"
+    lines = LINES_PER_BLOCK[ZIP]
+    blocks = [_zip(depth[y:y + lines].tobytes()) for y in range(0, height, lines)]
+    offset = 8 + len(header) + 8 * len(blocks)
+    table, body = [], []
+    for index, block in enumerate(blocks):
+        table.append(offset)
+        chunk = struct.pack("<2i", index * lines, len(block)) + block
+        body.append(chunk)
+        offset += len(chunk)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as handle:
+        handle.write(struct.pack("<2i", MAGIC, 2) + header + struct.pack(f"<{len(table)}Q", *table) + b"".join(body))
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,167 @@
+"""Import a CAD model file into Blender as one mesh object in metres, with its materials set up."""
+
+import re
+from pathlib import Path
+
+import bpy
+import numpy as np
+from mathutils import Matrix
+
+from . import materials
+from .errors import OnboardingError
+
+EXTENSIONS = (".ply", ".obj", ".gltf", ".glb", ".stl")
+AUTO_MM_ABOVE = 10.0
+"""--units auto: a model larger than 10 units along any axis is taken to be in mm (10 m objects are rare)."""
+
+
+def _run_importer(path: Path) -> None:
+    suffix = path.suffix.lower()
+    if suffix == ".ply":
+        bpy.ops.wm.ply_import(filepath=str(path))
+    elif suffix == ".obj":
+        bpy.ops.wm.obj_import(filepath=str(path))
+    elif suffix in (".gltf", ".glb"):
+        bpy.ops.import_scene.gltf(filepath=str(path))
+    else:
+        bpy.ops.wm.stl_import(filepath=str(path))
+
+
+def read_ply_header(path: Path) -> dict:
+    """Element counts, format and TextureFile comment of a PLY header; OnboardingError if it is not one."""
+    with open(path, "rb") as handle:
+        head = handle.read(65536)
+    if not head.startswith(b"ply"):
+        raise OnboardingError(f"{path}: not a PLY file (no 'ply' magic)")
+    end = head.find(b"end_header")
+    if end < 0:
+        raise OnboardingError(f"{path}: PLY header has no end_header")
+    lines = head[:end].decode("latin-1").splitlines()
+    header = {"elements": {}, "texture": None, "format": None}
+    for line in lines:
+        words = line.split()
+        if words[:1] == ["format"]:
+            header["format"] = words[1]
+        elif words[:1] == ["element"] and len(words) == 3:
+            header["elements"][words[1]] = int(words[2])
+        elif re.match(r"comment\s+TextureFile\s+", line):
+            header["texture"] = line.split(None, 2)[2].strip()
+    return header
+
+
+def _new_objects(before: set) -> list:
+    return [obj for obj in bpy.data.objects if obj.name not in before]
+
+
+def _join_meshes(meshes: list, name: str):
+    """Bake world transforms into the meshes and join them into one object at the identity."""
+    for obj in meshes:
+        obj.data.transform(obj.matrix_world)
+        obj.parent = None
+        obj.matrix_world.identity()
+    if len(meshes) > 1:
+        with bpy.context.temp_override(active_object=meshes[0], selected_editable_objects=meshes,
+                                       object=meshes[0], selected_objects=meshes):
+            bpy.ops.object.join()
+    joined = meshes[0]
+    joined.name = joined.data.name = name
+    return joined
+
+
+def _decide_units(vertices: np.ndarray, units: str) -> tuple[str, str]:
+    extent = float((vertices.max(axis=0) - vertices.min(axis=0)).max())
+    if units != "auto":
+        return units, f"units {units} as requested (largest extent {extent:.4g})"
+    decided = "mm" if extent > AUTO_MM_ABOVE else "m"
+    return decided, f"units auto -> {decided} (largest extent {extent:.4g} > {AUTO_MM_ABOVE:g})" if decided == "mm" \
+        else f"units auto -> m (largest extent {extent:.4g} <= {AUTO_MM_ABOVE:g})"
+
+
+def mesh_vertices(obj) -> np.ndarray:
+    coords = np.empty(len(obj.data.vertices) * 3, np.float64)
+    obj.data.vertices.foreach_get("co", coords)
+    return coords.reshape(-1, 3)
+
+
+def import_model(path, units: str = "auto"):
+    """Import PLY/OBJ/glTF/GLB/STL as one mesh object in metres at the identity, materials ready.
+
+    The decision on units is stored on the object: obj["cnos_units"] ("mm" or "m") and obj["cnos_units_reason"].
+    Raises OnboardingError naming the file for anything that would not render correctly.
+    """
+    path = Path(path)
+    if path.suffix.lower() not in EXTENSIONS:
+        raise OnboardingError(f"{path}: unknown model extension '{path.suffix}' (use {', '.join(EXTENSIONS)})")
+    if not path.is_file():
+        raise OnboardingError(f"{path}: model file not found")
+    if path.stat().st_size == 0:
+        raise OnboardingError(f"{path}: model file is empty")
+    ply = read_ply_header(path) if path.suffix.lower() == ".ply" else None
+    texture = None
+    if ply and ply["texture"]:
+        texture = materials.load_texture(path.parent / ply["texture"], path)
+    before = {obj.name for obj in bpy.data.objects}
+    try:
+        _run_importer(path)
+    except RuntimeError as error:
+        for obj in _new_objects(before):
+            bpy.data.objects.remove(obj, do_unlink=True)
+        problem = "truncated or corrupt PLY" if ply else "the importer failed"
+        reason = str(error).strip().splitlines()[-1] if str(error).strip() else "no details"
+        raise OnboardingError(f"{path}: cannot import, {problem} ({reason})") from error
+    created = _new_objects(before)
+    meshes = [obj for obj in created if obj.type == "MESH" and len(obj.data.vertices) > 0]
+    for obj in created:
+        if obj not in meshes:
+            bpy.data.objects.remove(obj, do_unlink=True)
+    if not meshes:
+        raise OnboardingError(f"{path}: contains no mesh vertices")
+    obj = _join_meshes(meshes, path.stem)
+    mesh = obj.data
+    if ply:
+        expected = ply["elements"]
+        if len(mesh.vertices) != expected.get("vertex", 0) or len(mesh.polygons) < expected.get("face", 0):
+            _remove(obj)
+            raise OnboardingError(f"{path}: truncated or corrupt PLY (header says {expected.get('vertex', 0)} "
+                                  f"vertices and {expected.get('face', 0)} faces, read {len(mesh.vertices)} and "
+                                  f"{len(mesh.polygons)})")
+    vertices = mesh_vertices(obj)
+    areas = np.zeros(len(mesh.polygons), np.float64)
+    mesh.polygons.foreach_get("area", areas)
+    if areas.sum() <= 0:
+        _remove(obj)
+        raise OnboardingError(f"{path}: zero-size mesh (its faces have no area)")
+    decided, reason = _decide_units(vertices, units)
+    if decided == "mm":
+        mesh.transform(Matrix.Scale(1e-3, 4))
+    mesh.update()
+    obj["cnos_units"], obj["cnos_units_reason"] = decided, reason
+    obj["cnos_source"] = str(path)
+    _setup_materials(obj, path, texture)
+    return obj
+
+
+def _setup_materials(obj, path: Path, texture) -> None:
+    mesh = obj.data
+    if texture is not None:
+        if "texture_u" not in mesh.attributes or "texture_v" not in mesh.attributes:
+            _remove(obj)
+            raise OnboardingError(f"{path}: names a TextureFile but has no texture_u/texture_v vertex properties")
+        uv_name = materials.uv_map_from_point_attributes(mesh)
+        materials.assign_material(obj, materials.texture_material(texture, uv_name))
+    elif not materials.has_material(obj) and mesh.color_attributes:
+        materials.assign_material(obj, materials.vertex_color_material(mesh.color_attributes[0].name))
+    elif not materials.has_material(obj):
+        materials.assign_material(obj, materials.neutral_material())
+    try:
+        materials.check_material_images(obj, path)
+    except OnboardingError:
+        _remove(obj)
+        raise
+
+
+def _remove(obj) -> None:
+    mesh = obj.data
+    bpy.data.objects.remove(obj, do_unlink=True)
+    if mesh.users == 0:
+        bpy.data.meshes.remove(mesh)

@@ -1,0 +1,164 @@
+"""Cycles set-up and one-render-per-view output: RGB, alpha mask, depth in mm and object index."""
+
+import math
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import bpy
+import numpy as np
+from mathutils import Matrix
+
+from . import camera as camera_maths
+from . import compat
+from .config import OnboardConfig
+from .errors import OnboardingError
+from .exr import read_exr
+
+SCENE_NAME = "CNOS onboarding"
+MASK_THRESHOLD = 0.5
+MISSED_DEPTH = 1e9
+"""Cycles writes 1e10 (metres) where a ray hit nothing."""
+
+
+@dataclass
+class RenderedView:
+    """One rendered view: uint8 RGB over black, alpha coverage, depth along the optical axis (0 = background)
+    in mm, and the per-pixel pass_index of the visible object (0 = background) when asked for."""
+
+    rgb: np.ndarray
+    alpha: np.ndarray
+    depth_mm: np.ndarray
+    object_index: np.ndarray | None
+
+    @property
+    def mask(self) -> np.ndarray:
+        return self.alpha >= MASK_THRESHOLD
+
+
+def configure_cycles(scene, config: OnboardConfig) -> str:
+    """Cycles with the config's quality settings, transparent film, depth + index passes; returns the device used."""
+    scene.render.engine = "CYCLES"
+    cycles = scene.cycles
+    device = "CPU"
+    if config.device == "GPU" and compat.enable_gpu() is not None:
+        device = "GPU"
+    cycles.device = device
+    cycles.samples = config.samples
+    cycles.use_adaptive_sampling = True
+    cycles.adaptive_threshold = config.adaptive_threshold
+    cycles.use_denoising = config.denoise
+    if config.denoise:
+        cycles.denoiser = "OPENIMAGEDENOISE"
+        cycles.denoising_input_passes = "RGB_ALBEDO_NORMAL"
+        cycles.denoising_prefilter = "FAST"
+    cycles.max_bounces = config.max_bounces
+    cycles.diffuse_bounces = cycles.glossy_bounces = min(2, config.max_bounces)
+    cycles.transmission_bounces = cycles.transparent_max_bounces = config.max_bounces
+    cycles.volume_bounces = 0
+    cycles.caustics_reflective = cycles.caustics_refractive = False
+    cycles.seed = config.seed
+    cycles.use_animated_seed = False
+    cycles.tile_size = 2048
+    scene.render.use_persistent_data = True
+    scene.render.film_transparent = True
+    scene.render.use_compositing = False
+    scene.render.use_sequencer = False
+    scene.view_settings.view_transform = "Standard"
+    scene.view_settings.look = "None"
+    scene.display_settings.display_device = "sRGB"
+    layer = scene.view_layers[0]
+    layer.use_pass_combined = True
+    layer.use_pass_z = True
+    layer.use_pass_object_index = True
+    compat.set_multilayer_exr_output(scene.render.image_settings)
+    return device
+
+
+def create_render_scene(config: OnboardConfig):
+    """A fresh scene with a camera, used for every view and every object of one onboarding run."""
+    scene = bpy.data.scenes.new(SCENE_NAME)
+    cam = bpy.data.objects.new("CNOS camera", bpy.data.cameras.new("CNOS camera"))
+    scene.collection.objects.link(cam)
+    scene.camera = cam
+    scene["cnos_device"] = configure_cycles(scene, config)
+    return scene
+
+
+def linear_to_srgb_uint8(linear: np.ndarray) -> np.ndarray:
+    """sRGB OETF (the 'Standard' view transform) of linear values, as uint8."""
+    linear = np.clip(linear, 0.0, 1.0)
+    srgb = np.where(linear <= 0.0031308, 12.92 * linear, 1.055 * np.power(linear, 1 / 2.4) - 0.055)
+    return np.round(srgb * 255).astype(np.uint8)
+
+
+def _render_exr(scene) -> dict:
+    handle, path = tempfile.mkstemp(prefix="cnos_view_", suffix=".exr")
+    os.close(handle)
+    scene.render.filepath = path
+    try:
+        bpy.ops.render.render(write_still=True, scene=scene.name)
+        if os.path.getsize(path) == 0:
+            raise OnboardingError(f"{path}: Cycles wrote no image (render failed or was cancelled)")
+        return read_exr(path)
+    finally:
+        Path(path).unlink(missing_ok=True)
+
+
+def _decode(channels: dict, layer: str, with_index: bool):
+    combined = [compat.pass_channel(channels, layer, "Combined", c) for c in "RGBA"]
+    depth = compat.pass_channel(channels, layer, compat.DEPTH_PASS, "Z")
+    index = compat.pass_channel(channels, layer, compat.OBJECT_INDEX_PASS, "X")
+    if any(plane is None for plane in combined) or depth is None or (with_index and index is None):
+        raise OnboardingError(f"render result lacks passes, got {sorted(channels)}")
+    return np.stack(combined[:3], axis=-1), combined[3], depth, index
+
+
+def _fill_missed_depth(depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Cycles takes depth from one sample: an edge pixel can be covered (alpha >= 0.5) with a missed depth.
+    Give such pixels the nearest depth of a covered 8-neighbour; any left over become 0 (background)."""
+    depth = np.where(depth < MISSED_DEPTH, depth, np.inf)
+    for _ in range(2):
+        missed = mask & ~np.isfinite(depth)
+        if not missed.any():
+            break
+        padded = np.pad(depth, 1, constant_values=np.inf)
+        h, w = depth.shape
+        neighbours = np.min([padded[dy:dy + h, dx:dx + w] for dy in range(3) for dx in range(3)], axis=0)
+        depth = np.where(missed, neighbours, depth)
+    return np.where(np.isfinite(depth), depth, 0.0)
+
+
+def render_view(scene, cam_matrix_world, K, width: int, height: int, object_index: bool = False) -> RenderedView:
+    """Render the scene from a camera pose (Blender matrix_world) with OpenCV intrinsics K at width x height.
+
+    One Cycles render writes a multilayer EXR (Combined, Depth, Object Index) that is read back with numpy.
+    fx != fy is rendered with square pixels at f = max(fx, fy) and resampled (nearest) to K's pixel grid.
+    Depth is in mm when the scene is in metres; background pixels (alpha < 0.5) get depth 0.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    cam = scene.camera
+    square = math.isclose(K[0, 0], K[1, 1], rel_tol=1e-9)
+    if square:
+        K_render, render_w, render_h = K, width, height
+    else:
+        K_render, render_w, render_h, sx, sy = camera_maths.square_pixel_plan(K, width, height)
+    camera_maths.set_camera_intrinsics(cam, scene, K_render, render_w, render_h)
+    cam.matrix_world = Matrix(np.asarray(cam_matrix_world, dtype=np.float64).tolist())
+    channels = _render_exr(scene)
+    linear, alpha, depth, index = _decode(channels, scene.view_layers[0].name, object_index)
+    if not square:
+        rows = np.round(np.arange(height) * sy).astype(int).clip(0, render_h - 1)
+        cols = np.round(np.arange(width) * sx).astype(int).clip(0, render_w - 1)
+        linear, alpha, depth = linear[rows][:, cols], alpha[rows][:, cols], depth[rows][:, cols]
+        index = index[rows][:, cols] if index is not None else None
+    mask = alpha >= MASK_THRESHOLD
+    depth_mm = np.where(mask, _fill_missed_depth(depth, mask) * 1000.0 * scene.unit_settings.scale_length, 0.0)
+    return RenderedView(
+        rgb=linear_to_srgb_uint8(linear),
+        alpha=alpha.astype(np.float32),
+        depth_mm=depth_mm.astype(np.float32),
+        object_index=np.round(index).astype(np.int32) if object_index else None,
+    )
+
