@@ -1,0 +1,140 @@
+"""Model checkpoints: official URLs, the cache folder, verified downloads and safe loading.
+
+The cache is `$CNOS_HOME` or, by default, `$XDG_CACHE_HOME/opencnos` (`~/.cache/opencnos`). A checkpoint is
+taken from an explicit path, else from the cache, else downloaded into the cache (unless `CNOS_OFFLINE=1`)
+with a progress bar and a sha256 check. Checkpoints are never unpickled with code execution: safetensors, or
+`torch.load(weights_only=True)`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+import urllib.error
+import urllib.request
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from .errors import CnosError
+
+_DINOV2 = "https://dl.fbaipublicfiles.com/dinov2"
+_SAM = "https://dl.fbaipublicfiles.com/segment_anything"
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """A downloadable checkpoint. `sha256` is None where the publisher gives no checksum (Meta's DINOv2
+    files): the download then records the digest it got next to the file (`<file>.sha256`)."""
+
+    filename: str
+    url: str
+    sha256: str | None = None
+
+
+CHECKPOINTS = {
+    "dinov2_vits14": Checkpoint("dinov2_vits14_pretrain.pth", f"{_DINOV2}/dinov2_vits14/dinov2_vits14_pretrain.pth"),
+    "dinov2_vitb14": Checkpoint("dinov2_vitb14_pretrain.pth", f"{_DINOV2}/dinov2_vitb14/dinov2_vitb14_pretrain.pth"),
+    "dinov2_vitl14": Checkpoint("dinov2_vitl14_pretrain.pth", f"{_DINOV2}/dinov2_vitl14/dinov2_vitl14_pretrain.pth"),
+    "dinov2_vitg14": Checkpoint("dinov2_vitg14_pretrain.pth", f"{_DINOV2}/dinov2_vitg14/dinov2_vitg14_pretrain.pth"),
+    "sam_vit_h": Checkpoint("sam_vit_h_4b8939.pth", f"{_SAM}/sam_vit_h_4b8939.pth",
+                            "a7bf3b02f3ebf1267aba913ff637d9a2d5c33d3173bb679e46d9f338c26f262e"),
+    "sam_vit_l": Checkpoint("sam_vit_l_0b3195.pth", f"{_SAM}/sam_vit_l_0b3195.pth",
+                            "3adcc4315b642a4d2101128f611684e8734c41232a17c648ed1693702a49a622"),
+    "sam_vit_b": Checkpoint("sam_vit_b_01ec64.pth", f"{_SAM}/sam_vit_b_01ec64.pth",
+                            "ec2df62732614e57411cdcf32a23ffdf28910380d03139ee0f4fcbe91eb8c912"),
+    "fastsam_x": Checkpoint("FastSAM-x.pt", "https://github.com/ultralytics/assets/releases/download/v8.2.0/FastSAM-x.pt"),
+}
+
+
+def cache_dir() -> Path:
+    """Where checkpoints are cached: $CNOS_HOME, else the user cache folder."""
+    if os.environ.get("CNOS_HOME"):
+        return Path(os.environ["CNOS_HOME"]).expanduser()
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache").expanduser() / "opencnos"
+
+
+def sha256_file(path: str | Path, chunk_bytes: int = 1 << 20) -> str:
+    digest = hashlib.sha256()
+    with Path(path).open("rb") as handle:
+        for chunk in iter(lambda: handle.read(chunk_bytes), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _fetch(url: str, out, progress: bool) -> None:
+    """Stream `url` into the binary file `out` with a tqdm bar (the only function that touches the network)."""
+    with urllib.request.urlopen(url, timeout=60) as response:
+        total = int(response.headers.get("Content-Length") or 0) or None
+        with tqdm(total=total, unit="B", unit_scale=True, desc=Path(url).name, disable=not progress) as bar:
+            for chunk in iter(lambda: response.read(1 << 20), b""):
+                out.write(chunk)
+                bar.update(len(chunk))
+
+
+def download(checkpoint: Checkpoint, destination: Path, progress: bool = True) -> Path:
+    """Download into a temporary sibling, check the sha256, then rename into place; Ctrl+C leaves nothing."""
+    destination.parent.mkdir(parents=True, exist_ok=True)
+    handle, temp_name = tempfile.mkstemp(prefix=f".{destination.name}.", suffix=".part", dir=destination.parent)
+    temp = Path(temp_name)
+    try:
+        with os.fdopen(handle, "wb") as out:
+            _fetch(checkpoint.url, out, progress)
+        digest = sha256_file(temp)
+        if checkpoint.sha256 is not None and digest != checkpoint.sha256:
+            raise CnosError(f"{checkpoint.url}: downloaded file has sha256 {digest}, expected {checkpoint.sha256}; "
+                            "the download is corrupt or the file changed upstream")
+        os.replace(temp, destination)
+    except (urllib.error.URLError, OSError) as error:
+        raise CnosError(
+            f"{destination}: checkpoint not found and the download from {checkpoint.url} failed ({error}); "
+            f"download it there yourself or pass its path"
+        ) from None
+    finally:
+        temp.unlink(missing_ok=True)
+    if checkpoint.sha256 is None:
+        destination.with_name(destination.name + ".sha256").write_text(f"{digest}  {destination.name}\n")
+    return destination
+
+
+def resolve_checkpoint(name: str, path: str | Path | None = None, progress: bool = True) -> Path:
+    """The checkpoint file for `name`: `path` if given, else the cached file, else a fresh download."""
+    if path is not None:
+        path = Path(path).expanduser()
+        if not path.is_file():
+            raise CnosError(f"{path}: checkpoint file not found")
+        return path
+    if name not in CHECKPOINTS:
+        raise CnosError(f"no known checkpoint named {name!r}; known: {', '.join(CHECKPOINTS)}")
+    checkpoint = CHECKPOINTS[name]
+    cached = cache_dir() / checkpoint.filename
+    if cached.is_file():
+        return cached
+    if os.environ.get("CNOS_OFFLINE") == "1":
+        raise CnosError(f"{cached}: checkpoint not found and CNOS_OFFLINE=1; download {checkpoint.url} "
+                        f"to that path or pass its path")
+    return download(checkpoint, cached, progress)
+
+
+def load_state_dict_safely(path: str | Path) -> dict[str, torch.Tensor]:
+    """Tensors from a .safetensors file or a plain torch checkpoint, never running pickled code."""
+    path = Path(path)
+    try:
+        if path.suffix == ".safetensors":
+            from safetensors.torch import load_file
+
+            return load_file(str(path), device="cpu")
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise CnosError(f"{path}: checkpoint file not found") from None
+    except Exception as error:  # weights_only refuses code; also truncated files, wrong formats
+        raise CnosError(
+            f"{path}: not a loadable tensor checkpoint (refused to unpickle anything but tensors): "
+            f"{str(error).splitlines()[0]}"
+        ) from None
+    if not isinstance(state, dict):
+        raise CnosError(f"{path}: checkpoint holds a {type(state).__name__}, expected a dict of tensors")
+    return state
