@@ -1,0 +1,59 @@
+"""`fastsam` proposals: FastSAM-x through ultralytics (the optional extra `opencnos[fastsam]`).
+
+Caution: ultralytics loads `.pt` checkpoints by unpickling them (it has no weights-only path), so give it only
+the official `FastSAM-x.pt` release, never an untrusted file. The other proposers never unpickle code.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ..config import FastSamConfig
+from ..errors import CnosError
+from . import Proposals, check_image, masks_to_size
+
+INSTALL_HINT = "the fastsam proposer needs ultralytics: pip install 'opencnos[fastsam]'"
+
+
+def import_fastsam():
+    """ultralytics' FastSAM class, or a CnosError naming the extra to install."""
+    try:
+        from ultralytics import FastSAM
+    except ImportError as error:
+        raise CnosError(f"{INSTALL_HINT} ({error})") from None
+    return FastSAM
+
+
+class FastSamProposer:
+    """FastSAM with the CNOS settings; retina masks come back at the image's resolution."""
+
+    def __init__(self, model, device: str = "cpu", config: FastSamConfig = FastSamConfig()):
+        self.model, self.device, self.config = model, device, config
+
+    def __call__(self, image: np.ndarray) -> Proposals:
+        check_image(image)
+        config = self.config
+        result = self.model(
+            np.ascontiguousarray(image[..., ::-1]),  # ultralytics reads numpy images as BGR
+            device=self.device,
+            retina_masks=config.retina_masks,
+            imgsz=config.imgsz,
+            conf=config.conf,
+            iou=config.iou,
+            max_det=config.max_det,
+            verbose=False,
+        )[0]
+        if result.masks is None:
+            return Proposals.from_masks(torch.zeros((0, *image.shape[:2]), dtype=torch.bool), torch.zeros(0))
+        masks = masks_to_size(result.masks.data.cpu() > 0.5, image.shape[:2])
+        return Proposals.from_masks(masks, result.boxes.conf.cpu().float())
+
+
+def build_fastsam_proposer(weights=None, device: str = "cpu", config: FastSamConfig | None = None):
+    """FastSAM-x from a path or the cache; a missing ultralytics is a clear error naming the extra."""
+    from ..weights import resolve_checkpoint
+
+    FastSAM = import_fastsam()
+    checkpoint = resolve_checkpoint("fastsam_x", weights)
+    return FastSamProposer(FastSAM(str(checkpoint)), device, config or FastSamConfig())

@@ -1,0 +1,72 @@
+"""BOP 2D detection/segmentation results: a JSON list with uncompressed column-major RLE masks."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import CnosError
+
+
+def mask_to_rle(mask: np.ndarray) -> dict[str, Any]:
+    """Uncompressed COCO RLE of a bool HxW mask: run lengths over the column-major pixels, starting with 0s."""
+    flat = np.asarray(mask, dtype=bool).ravel(order="F")
+    changes = np.flatnonzero(flat[1:] != flat[:-1]) + 1
+    boundaries = np.concatenate([[0], changes, [flat.size]])
+    counts = np.diff(boundaries).tolist()
+    if flat.size and flat[0]:
+        counts = [0] + counts
+    return {"counts": counts, "size": [int(mask.shape[0]), int(mask.shape[1])]}
+
+
+def mask_to_bbox(mask: np.ndarray) -> list[int]:
+    """[x, y, width, height] of the mask's pixels (width = last column - first column + 1); zeros if empty."""
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if len(rows) == 0:
+        return [0, 0, 0, 0]
+    return [int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1)]
+
+
+def detection_entries(detections, scene_id: int, image_id: int, seconds: float | None = None) -> list[dict]:
+    """BOP entries for one image's Detections; `time` defaults to the detections' proposal + matching time."""
+    seconds = detections.seconds if seconds is None else seconds
+    masks = detections.masks.cpu().numpy()
+    return [
+        {
+            "scene_id": int(scene_id),
+            "image_id": int(image_id),
+            "category_id": int(obj_id),
+            "score": float(score),
+            "bbox": mask_to_bbox(mask),
+            "segmentation": mask_to_rle(mask),
+            "time": float(seconds),
+        }
+        for mask, obj_id, score in zip(masks, detections.obj_ids.tolist(), detections.scores.tolist())
+    ]
+
+
+def results_filename(method: str, dataset: str, split: str) -> str:
+    """The BOP convention METHOD_DATASET-SPLIT.json; the method name may not contain '_'."""
+    if "_" in method or not method:
+        raise CnosError(f"method name {method!r} must be non-empty and without '_' (BOP file name convention)")
+    return f"{method}_{dataset}-{split}.json"
+
+
+def write_results_atomic(path: str | Path, entries: list[dict]) -> Path:
+    """Write the results list compactly through a temporary sibling file renamed into place."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(handle, "w", encoding="utf-8") as out:
+            json.dump(entries, out, separators=(",", ":"))
+        os.replace(temp_name, path)
+    except BaseException:
+        Path(temp_name).unlink(missing_ok=True)
+        raise
+    return path

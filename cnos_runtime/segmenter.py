@@ -1,0 +1,89 @@
+"""The CNOS pipeline on one image: proposals -> filter -> crops -> descriptors -> matching -> Detections."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+
+from .config import SegmenterConfig
+from .errors import CnosError
+from .matching import match
+from .preprocess import crop_proposals
+from .proposals import Proposals, check_image
+from .proposals.filter import filter_proposals
+
+STAGES = ("proposals", "descriptors", "matching")
+
+
+@dataclass
+class Detections:
+    """Detected objects, best first, at the image's resolution; timings in seconds per stage."""
+
+    masks: torch.Tensor  # bool [D, H, W]
+    boxes: torch.Tensor  # float32 [D, 4] xyxy, max exclusive
+    obj_ids: torch.Tensor  # int64 [D]
+    scores: torch.Tensor  # float32 [D]
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.masks)
+
+    @property
+    def seconds(self) -> float:
+        """The BOP `time`: proposal + matching stages; as in the reference, descriptors count as proposal time."""
+        return float(sum(self.timings.get(stage, 0.0) for stage in STAGES))
+
+
+def check_descriptor_matches_bank(bank, descriptor) -> None:
+    """A bank may only be matched with the descriptor (name, weights, size) that built it."""
+    built_with = bank.metadata.get("descriptor")
+    if built_with != descriptor.name:
+        raise CnosError(f"the bank was built with descriptor {built_with!r}, not {descriptor.name!r}; "
+                        "rebuild it with `cnos bank` or segment with the bank's descriptor")
+    bank_weights = bank.metadata.get("weights_sha256")
+    if bank_weights and descriptor.weights_sha256 and bank_weights != descriptor.weights_sha256:
+        raise CnosError(f"the bank was built with {descriptor.name} weights {bank_weights[:12]}..., "
+                        f"not {descriptor.weights_sha256[:12]}...")
+    if bank.descriptors.shape[-1] != descriptor.dim:
+        raise CnosError(f"the bank holds {bank.descriptors.shape[-1]}-d descriptors, {descriptor.name} "
+                        f"gives {descriptor.dim}-d")
+
+
+class Segmenter:
+    """Segments the bank's objects in RGB images; `segment(image, **context)` (context only for `gt`)."""
+
+    def __init__(self, bank, proposer: Callable[..., Proposals], descriptor, config: SegmenterConfig = SegmenterConfig()):
+        check_descriptor_matches_bank(bank, descriptor)
+        self.bank, self.proposer, self.descriptor, self.config = bank, proposer, descriptor, config
+        self.obj_ids = torch.as_tensor(bank.obj_ids, dtype=torch.int64)
+
+    def describe(self, image: np.ndarray, masks: torch.Tensor) -> torch.Tensor:
+        """Descriptors [N, C] of the proposal crops, computed `proposal_chunk` masks at a time."""
+        chunks = [
+            self.descriptor(crop_proposals(image, chunk.numpy(), self.config.preprocess))
+            for chunk in masks.split(self.config.proposal_chunk)
+        ]
+        return torch.cat(chunks) if chunks else torch.zeros((0, self.descriptor.dim))
+
+    def segment(self, image: np.ndarray, **context) -> Detections:
+        check_image(image)
+        start = time.perf_counter()
+        proposals = filter_proposals(self.proposer(image, **context), self.config.proposal_filter)
+        proposed = time.perf_counter()
+        query = self.describe(image, proposals.masks)
+        described = time.perf_counter()
+        bank = self.bank.descriptors.to(query.device)
+        result = match(query, bank, proposals.boxes.to(query.device), self.config.matching)
+        kept = result.proposal_index.cpu()
+        matched = time.perf_counter()
+        return Detections(
+            masks=proposals.masks[kept],
+            boxes=proposals.boxes[kept],
+            obj_ids=self.obj_ids[result.obj_index.cpu()],
+            scores=result.score.cpu().float(),
+            timings={"proposals": proposed - start, "descriptors": described - proposed, "matching": matched - described},
+        )
