@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Blender 4.2 LTS compatibility check: run the add-on tests under a bpy 4.2.x wheel in a second venv.
-# Idempotent: the venv is (re)built only when missing or when pyproject.toml / the bpy pin changed.
+# Idempotent: the venv is (re)built only when missing or when pyproject.toml, this script or the pin changed.
 # Usage: .ci/blender42_check.sh [extra pytest args]   (env: BPY42_VERSION, BLENDER42_VENV, PYTHON)
 set -euo pipefail
 
@@ -9,13 +9,19 @@ VENV="${BLENDER42_VENV:-$ROOT/.venv-blender42}"
 BPY_VERSION="${BPY42_VERSION:-4.2.23}"
 PYTHON="${PYTHON:-$(command -v python3.11 || command -v python3)}"
 STAMP="$VENV/.opencnos-stamp"
-WANT="bpy==$BPY_VERSION $(sha256sum "$ROOT/pyproject.toml" | cut -d' ' -f1)"
+WANT="bpy==$BPY_VERSION $ROOT $(cat "$ROOT/pyproject.toml" "${BASH_SOURCE[0]}" | sha256sum | cut -d' ' -f1)"
 
 if [[ ! -f "$STAMP" || "$(cat "$STAMP")" != "$WANT" ]]; then
   echo "blender42_check: building $VENV with bpy==$BPY_VERSION"
   rm -rf "$VENV"
   "$PYTHON" -m venv "$VENV"
-  "$VENV/bin/python" -m pip install -q -e "$ROOT[blender,dev]" "bpy==$BPY_VERSION"
+  # opencv: the UI tests read the rendered pack back with cnos_runtime.pack (the contract check).
+  if ! "$VENV/bin/python" -m pip install -e "$ROOT[blender,dev]" "bpy==$BPY_VERSION" \
+      "opencv-python-headless>=4.8,<4.12" >"$VENV/pip.log" 2>&1; then
+    cat "$VENV/pip.log" >&2
+    echo "blender42_check: pip install failed (log above)" >&2
+    exit 1
+  fi
   echo "$WANT" > "$STAMP"
 fi
 

@@ -5,14 +5,16 @@ from pathlib import Path
 import bpy
 
 from ..core.errors import OnboardingError
-from ..core.model_import import SUPPORTED_EXTENSIONS
+from ..core.model_import import EXTENSIONS
 from ..core.onboard import onboard_steps
+from .preview import is_preview
 from .properties import onboard_config, parse_obj_ids
 
 
 def selected_meshes(context) -> list:
-    """The selected mesh objects, sorted by name so obj ids follow a stable order."""
-    return sorted((obj for obj in context.selected_objects if obj.type == "MESH"), key=lambda obj: obj.name)
+    """The selected mesh objects (not the camera preview), sorted by name so obj ids follow a stable order."""
+    meshes = (obj for obj in context.selected_objects if obj.type == "MESH" and not is_preview(obj))
+    return sorted(meshes, key=lambda obj: obj.name)
 
 
 def folder_models(folder: str) -> list[Path]:
@@ -20,9 +22,9 @@ def folder_models(folder: str) -> list[Path]:
     path = Path(bpy.path.abspath(folder))
     if not folder or not path.is_dir():
         raise OnboardingError(f"{path}: models folder not found")
-    models = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in SUPPORTED_EXTENSIONS)
+    models = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in EXTENSIONS)
     if not models:
-        raise OnboardingError(f"{path}: no model files ({', '.join(sorted(SUPPORTED_EXTENSIONS))})")
+        raise OnboardingError(f"{path}: no model files ({', '.join(sorted(EXTENSIONS))})")
     return models
 
 

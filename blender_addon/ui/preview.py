@@ -23,6 +23,11 @@ def bounding_sphere(obj) -> tuple[np.ndarray, float]:
     return center, float(np.linalg.norm(world - center, axis=1).max())
 
 
+def is_preview(obj) -> bool:
+    """Whether an object belongs to the preview rig (never a model to onboard)."""
+    return any(collection.name == COLLECTION_NAME for collection in obj.users_collection)
+
+
 def _collection(context):
     collection = bpy.data.collections.get(COLLECTION_NAME)
     if collection is None:
@@ -35,6 +40,7 @@ def _collection(context):
 def show(context, objects, config: OnboardConfig) -> list:
     """Replace the preview with a rig per object: the wire icosphere and the template cameras; returns the cameras."""
     clear()
+    active = context.view_layer.objects.active
     collection = _collection(context)
     cameras = []
     for obj in objects:
@@ -53,6 +59,11 @@ def show(context, objects, config: OnboardConfig) -> list:
             camera.matrix_world = Matrix(look_at(center + distance * direction, center).tolist())
             collection.objects.link(camera)
             cameras.append(camera)
+    for obj in collection.objects:  # the icosphere operator selected its spheres: give the selection back
+        obj.select_set(False)
+    for obj in objects:
+        obj.select_set(True)
+    context.view_layer.objects.active = active
     return cameras
 
 

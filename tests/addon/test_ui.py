@@ -1,0 +1,213 @@
+"""The add-on's UI under the bpy module: registration, preferences, preview cameras, the render operator."""
+
+import hashlib
+import json
+
+import addon_utils
+import bpy
+import numpy as np
+import pytest
+
+from blender_addon.core.config import OnboardConfig
+from blender_addon.ui import CLASSES
+from blender_addon.ui.job import TemplateJob
+from blender_addon.ui.preferences import ADDON_ID, _on_load_post, addon_preferences
+from blender_addon.ui.preview import COLLECTION_NAME, bounding_sphere
+
+TINY = {"views": "12", "samples": 2, "resolution": 48}
+
+
+def _raise(error):
+    raise error
+
+
+def _enable():
+    module = addon_utils.enable(ADDON_ID, default_set=True, handle_error=_raise)
+    assert module is not None
+
+
+def _disable():
+    addon_utils.disable(ADDON_ID, default_set=True, handle_error=_raise)
+
+
+@pytest.fixture
+def addon():
+    _enable()
+    yield bpy.context.scene.cnos
+    _disable()
+
+
+@pytest.fixture
+def cone():
+    """A selected, asymmetric mesh object away from the origin, as a user would have in the scene."""
+    bpy.ops.mesh.primitive_cone_add(radius1=0.04, depth=0.1, location=(0.3, -0.2, 0.1))
+    obj = bpy.context.active_object
+    obj.rotation_euler = (0.3, 0.0, 0.7)
+    bpy.context.view_layer.update()
+    obj.select_set(True)
+    return obj
+
+
+def _tiny(settings, out_dir, **overrides):
+    for name, value in {**TINY, "output_dir": str(out_dir), **overrides}.items():
+        setattr(settings, name, value)
+
+
+def _snapshot(folder):
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def _registered() -> list[bool]:
+    return [cls.is_registered for cls in CLASSES] + [
+        hasattr(bpy.types.Scene, "cnos"), hasattr(bpy.types.WindowManager, "cnos_job"),
+        _on_load_post in bpy.app.handlers.load_post]
+
+
+def test_register_and_unregister_twice():
+    assert not any(_registered())
+    for _ in range(2):
+        _enable()
+        assert all(_registered())
+        assert bpy.context.preferences.addons.get(ADDON_ID) is not None
+        _disable()
+        assert not any(_registered())
+        assert bpy.context.preferences.addons.get(ADDON_ID) is None
+
+
+def test_preferences_defaults_flow_into_new_scenes_and_reset(addon, tmp_path):
+    preferences = addon_preferences()
+    config = OnboardConfig()
+    assert (int(preferences.views), preferences.samples, preferences.resolution, preferences.lighting) == (
+        config.views, config.samples, config.resolution, config.lighting)
+    preferences.views, preferences.samples, preferences.resolution = "162", 5, 96
+    preferences.lighting, preferences.device, preferences.output_dir = "random", "GPU", str(tmp_path)
+
+    bpy.ops.wm.read_homefile(use_empty=True)  # a new file: the load_post handler applies the defaults
+    settings = bpy.context.scene.cnos
+    assert (settings.views, settings.samples, settings.resolution) == ("162", 5, 96)
+    assert (settings.lighting, settings.device, settings.output_dir) == ("random", "GPU", str(tmp_path))
+
+    settings.samples, settings.views = 300, "12"
+    assert bpy.ops.cnos.reset_settings() == {"FINISHED"}
+    assert (settings.samples, settings.views) == (5, "162")
+
+
+def _preview_cameras():
+    collection = bpy.data.collections[COLLECTION_NAME]
+    return sorted((o for o in collection.objects if o.type == "CAMERA"), key=lambda o: o.name), [
+        o for o in collection.objects if o.type == "MESH"]
+
+
+@pytest.mark.parametrize("views", ["12", "42"])
+def test_preview_cameras_sit_on_the_icosphere_and_look_at_the_centre(addon, cone, views):
+    addon.views = views
+    for _ in range(2):  # a second preview replaces the first
+        assert bpy.ops.cnos.preview_cameras() == {"FINISHED"}
+    cameras, spheres = _preview_cameras()
+    assert len(cameras) == int(views)
+    assert len(spheres) == 1 and len(spheres[0].data.vertices) == int(views)
+
+    center, _ = bounding_sphere(cone)
+    positions = np.array([camera.matrix_world.translation for camera in cameras])
+    distances = np.linalg.norm(positions - center, axis=1)
+    np.testing.assert_allclose(distances, distances[0], rtol=1e-5)
+    sphere_world = np.array([spheres[0].matrix_world @ v.co for v in spheres[0].data.vertices])
+    gaps = np.linalg.norm(positions[:, None] - sphere_world[None], axis=2).min(axis=1)
+    assert gaps.max() < 1e-4 * distances[0]  # float32 mesh vertices
+    for camera, position in zip(cameras, positions):
+        forward = -np.array(camera.matrix_world.to_3x3().col[2])
+        assert np.dot(forward, (center - position) / np.linalg.norm(center - position)) > 1 - 1e-6
+
+    assert bpy.ops.cnos.clear_preview() == {"FINISHED"}
+    assert COLLECTION_NAME not in bpy.data.collections
+    assert not bpy.data.cameras and cone.name in bpy.data.objects
+
+
+def test_render_operator_writes_a_pack_of_the_selected_object(addon, cone, tmp_path):
+    from cnos_runtime.pack import load_pack
+
+    out_dir = tmp_path / "pack"
+    _tiny(addon, out_dir, obj_ids="7")
+    matrix_before = np.array(cone.matrix_world)
+
+    assert bpy.ops.cnos.render_templates() == {"FINISHED"}
+
+    pack = load_pack(out_dir)
+    assert pack.obj_ids == [7]
+    obj = pack.object(7)
+    assert len(obj.views) == 12
+    masks, rgbs = obj.load_masks(), obj.load_rgbs()
+    assert masks.shape == (12, 48, 48) and rgbs.shape == (12, 48, 48, 3)
+    assert masks.any(axis=(1, 2)).all() and not masks.all(axis=(1, 2)).any()
+    assert rgbs[~masks].max() <= 8  # black background
+    assert rgbs[masks].mean() > 20  # a lit object
+    manifest = json.loads((out_dir / "pack.json").read_text())
+    assert manifest["render"]["samples"] == 2 and manifest["render"]["resolution"] == [48, 48]
+    # onboarding from the UI leaves the user's object where it was
+    assert cone.name in bpy.data.objects
+    np.testing.assert_allclose(np.array(cone.matrix_world), matrix_before)
+    assert not bpy.context.window_manager.cnos_job.running
+
+
+def test_render_operator_reports_bad_input_and_writes_nothing(addon, tmp_path):
+    out_dir = tmp_path / "pack"
+    _tiny(addon, out_dir)
+    with pytest.raises(RuntimeError, match="no mesh object selected"):
+        bpy.ops.cnos.render_templates()
+
+    addon.source, addon.models_dir = "FOLDER", str(tmp_path / "nowhere")
+    with pytest.raises(RuntimeError, match="nowhere.*models folder not found"):
+        bpy.ops.cnos.render_templates()
+
+    (tmp_path / "models").mkdir()
+    (tmp_path / "models" / "notes.txt").write_text("not a model")
+    addon.models_dir = str(tmp_path / "models")
+    with pytest.raises(RuntimeError, match="no model files"):
+        bpy.ops.cnos.render_templates()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["models"]
+
+
+def test_render_operator_rejects_bad_object_ids(addon, cone, tmp_path):
+    _tiny(addon, tmp_path / "pack", obj_ids="1 x")
+    with pytest.raises(RuntimeError, match="object ids must be integers"):
+        bpy.ops.cnos.render_templates()
+    addon.obj_ids = "1 2"
+    with pytest.raises(RuntimeError, match="need 1 distinct positive object ids"):
+        bpy.ops.cnos.render_templates()
+    assert not any(tmp_path.iterdir())
+
+
+def test_render_from_a_models_folder(addon, shared_real, tmp_path):
+    models = tmp_path / "models"
+    models.mkdir()
+    (models / "obj_000005.ply").symlink_to(shared_real / "lm_example" / "obj_000005.ply")
+    _tiny(addon, tmp_path / "pack", source="FOLDER", models_dir=str(models), obj_ids="5")
+    assert bpy.ops.cnos.render_templates() == {"FINISHED"}
+    manifest = json.loads((tmp_path / "pack" / "pack.json").read_text())
+    assert [entry["obj_id"] for entry in manifest["objects"]] == [5]
+    assert manifest["objects"][0]["views"] == 12
+
+
+def test_cancelled_render_leaves_the_previous_pack_intact(addon, cone, tmp_path):
+    out_dir = tmp_path / "pack"
+    _tiny(addon, out_dir, obj_ids="3")
+    assert bpy.ops.cnos.render_templates() == {"FINISHED"}
+    before = _snapshot(out_dir)
+
+    addon.samples = 3  # a re-render that the user cancels after two views (what Esc does in the modal loop)
+    job = TemplateJob(bpy.context)
+    assert job.step() is not None and job.step() is not None
+    job.cancel()
+
+    assert _snapshot(out_dir) == before
+    assert [p.name for p in tmp_path.iterdir()] == ["pack"]
+    assert job.step() is None and job.pack is None  # a cancelled job writes nothing more
+
+
+def test_cancelled_first_render_leaves_no_pack(addon, cone, tmp_path):
+    _tiny(addon, tmp_path / "pack")
+    job = TemplateJob(bpy.context)
+    assert job.step() is not None
+    job.cancel()
+    assert not any(tmp_path.iterdir())
