@@ -1,5 +1,6 @@
 """One template render started from the panel: its inputs, its generator, its progress display."""
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import bpy
@@ -9,6 +10,18 @@ from ..core.model_import import EXTENSIONS
 from ..core.onboard import onboard_steps
 from .preview import is_preview
 from .properties import onboard_config, parse_obj_ids
+
+
+@dataclass
+class JobStatus:
+    """What the panel shows about the running render (runtime state, never saved in a .blend file)."""
+
+    running: bool = False
+    progress: float = 0.0
+    message: str = ""
+
+
+STATUS = JobStatus()
 
 
 def selected_meshes(context) -> list:
@@ -108,8 +121,7 @@ class ProgressDisplay:
         self._set(False, 0.0, None)
 
     def _set(self, running: bool, fraction: float, text: str | None) -> None:
-        job = self.window_manager.cnos_job
-        job.running, job.progress, job.message = running, fraction, text or ""
+        STATUS.running, STATUS.progress, STATUS.message = running, fraction, text or ""
         if self.workspace is not None:
             self.workspace.status_text_set(text)
         if self.area is not None:

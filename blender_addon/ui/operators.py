@@ -6,7 +6,7 @@ import bpy
 
 from ..core.errors import OnboardingError
 from . import preview
-from .job import ProgressDisplay, TemplateJob, selected_meshes
+from .job import STATUS, ProgressDisplay, TemplateJob, selected_meshes
 from .preferences import addon_preferences
 from .properties import apply_preferences, onboard_config
 
@@ -24,7 +24,7 @@ class CNOS_OT_render_templates(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return context.scene is not None and not context.window_manager.cnos_job.running
+        return context.scene is not None and not STATUS.running
 
     def execute(self, context):
         """Render to completion without returning to the event loop (background mode, scripts, tests)."""

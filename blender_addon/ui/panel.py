@@ -2,7 +2,7 @@
 
 import bpy
 
-from .job import selected_meshes
+from .job import STATUS, selected_meshes
 
 
 class CNOS_PT_templates(bpy.types.Panel):
@@ -15,7 +15,7 @@ class CNOS_PT_templates(bpy.types.Panel):
     bl_category = "CNOS"
 
     def draw(self, context):
-        settings, job = context.scene.cnos, context.window_manager.cnos_job
+        settings = context.scene.cnos
         layout = self.layout
         layout.use_property_split = True
         layout.use_property_decorate = False
@@ -36,8 +36,8 @@ class CNOS_PT_templates(bpy.types.Panel):
         row = layout.row(align=True)
         row.operator("cnos.preview_cameras", icon="CAMERA_DATA")
         row.operator("cnos.clear_preview", text="", icon="X")
-        if job.running:
-            layout.progress(factor=job.progress, type="BAR", text=job.message)
+        if STATUS.running:
+            layout.progress(factor=STATUS.progress, type="BAR", text=STATUS.message)
         else:
             layout.operator("cnos.render_templates", icon="RENDER_STILL")
         layout.operator("cnos.reset_settings", icon="LOOP_BACK")

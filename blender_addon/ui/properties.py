@@ -1,7 +1,7 @@
-"""The panel's settings (per scene), the running job's state (per window manager), and OnboardConfig from them."""
+"""The panel's settings (stored per scene) and the OnboardConfig they describe."""
 
 import bpy
-from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, IntProperty, PointerProperty, StringProperty
 
 from ..core.config import DEVICES, LIGHTINGS, UNITS, VIEW_COUNTS, OnboardConfig
 
@@ -57,16 +57,6 @@ class CNOS_PG_settings(bpy.types.PropertyGroup):
     }
 
 
-class CNOS_PG_job(bpy.types.PropertyGroup):
-    """Progress of the running template render, for the panel."""
-
-    __annotations__ = {
-        "running": BoolProperty(default=False),
-        "progress": FloatProperty(min=0.0, max=1.0, default=0.0, subtype="FACTOR"),
-        "message": StringProperty(),
-    }
-
-
 def onboard_config(settings) -> OnboardConfig:
     """The OnboardConfig the settings describe (raises ValueError on a bad combination)."""
     return OnboardConfig(views=int(settings.views), samples=settings.samples, resolution=settings.resolution,
@@ -95,14 +85,12 @@ def apply_preferences(settings, preferences) -> None:
     settings.defaults_applied = True
 
 
-CLASSES = (CNOS_PG_settings, CNOS_PG_job)
+CLASSES = (CNOS_PG_settings,)
 
 
 def register() -> None:
     bpy.types.Scene.cnos = PointerProperty(type=CNOS_PG_settings)
-    bpy.types.WindowManager.cnos_job = PointerProperty(type=CNOS_PG_job)
 
 
 def unregister() -> None:
-    del bpy.types.WindowManager.cnos_job
     del bpy.types.Scene.cnos

@@ -10,7 +10,7 @@ import pytest
 
 from blender_addon.core.config import OnboardConfig
 from blender_addon.ui import CLASSES
-from blender_addon.ui.job import TemplateJob
+from blender_addon.ui.job import STATUS, TemplateJob
 from blender_addon.ui.preferences import ADDON_ID, _on_load_post, addon_preferences
 from blender_addon.ui.preview import COLLECTION_NAME, bounding_sphere
 
@@ -60,8 +60,7 @@ def _snapshot(folder):
 
 def _registered() -> list[bool]:
     return [cls.is_registered for cls in CLASSES] + [
-        hasattr(bpy.types.Scene, "cnos"), hasattr(bpy.types.WindowManager, "cnos_job"),
-        _on_load_post in bpy.app.handlers.load_post]
+        hasattr(bpy.types.Scene, "cnos"), _on_load_post in bpy.app.handlers.load_post]
 
 
 def test_register_and_unregister_twice():
@@ -147,7 +146,7 @@ def test_render_operator_writes_a_pack_of_the_selected_object(addon, cone, tmp_p
     # onboarding from the UI leaves the user's object where it was
     assert cone.name in bpy.data.objects
     np.testing.assert_allclose(np.array(cone.matrix_world), matrix_before)
-    assert not bpy.context.window_manager.cnos_job.running
+    assert not STATUS.running
 
 
 def test_render_operator_reports_bad_input_and_writes_nothing(addon, tmp_path):
