@@ -7,15 +7,16 @@ from pathlib import Path
 import numpy as np
 
 
-def write_json_atomic(path, obj) -> Path:
-    """Write JSON through a temporary sibling and a rename. Top-level dicts get one key per line, as BOP does."""
+def write_json_atomic(path, obj, bop_style: bool = True) -> Path:
+    """Write JSON through a temporary sibling and a rename. With bop_style, a top-level dict gets one key per
+    line as bop_toolkit writes it; otherwise the JSON is indented."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if isinstance(obj, dict):
+    if bop_style and isinstance(obj, dict):
         lines = [f"  {json.dumps(str(key))}: {json.dumps(value, sort_keys=True)}" for key, value in obj.items()]
         text = "{\n" + ",\n".join(lines) + "\n}\n" if lines else "{}\n"
     else:
-        text = json.dumps(obj, indent=2, sort_keys=True) + "\n"
+        text = json.dumps(obj, indent=2) + "\n"
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     tmp.write_text(text)
     os.replace(tmp, path)

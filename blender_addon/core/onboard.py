@@ -1,0 +1,206 @@
+"""Onboarding as a generator of Progress steps: import, render every view, write the pack atomically."""
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import bpy
+import numpy as np
+
+from . import camera as camera_maths
+from . import lighting, pack
+from .bop_format import models_info_entry, write_ply_mm
+from .config import OnboardConfig
+from .contact_sheet import contact_sheet
+from .errors import OnboardingError
+from .materials import vertex_colors_uint8
+from .model_import import import_model
+from .render import create_render_scene, render_view
+from .viewpoints import icosphere_viewpoints, look_at
+
+TOOL = "opencnos blender add-on"
+TOOL_VERSION = "0.1.0"
+
+
+@dataclass
+class Progress:
+    """Views done out of total, and what is happening."""
+
+    done: int
+    total: int
+    message: str
+
+
+@dataclass
+class _Model:
+    obj: object
+    name: str
+    source_sha256: str
+    owned: bool
+    note: str
+
+
+def _resolve_ids(models: list, obj_ids, existing: dict | None) -> list[int]:
+    if obj_ids is None:
+        start = max((entry["obj_id"] for entry in (existing or {}).get("objects", [])), default=0) + 1
+        return list(range(start, start + len(models)))
+    obj_ids = [int(i) for i in obj_ids]
+    if len(obj_ids) != len(models):
+        raise OnboardingError(f"got {len(obj_ids)} obj ids for {len(models)} models")
+    if len(set(obj_ids)) != len(obj_ids) or min(obj_ids) < 1 or max(obj_ids) > 999999:
+        raise OnboardingError(f"obj ids must be distinct integers in 1..999999, got {obj_ids}")
+    return obj_ids
+
+
+def _header(config: OnboardConfig, device: str) -> dict:
+    return {
+        "format": pack.FORMAT,
+        "version": pack.VERSION,
+        "created_by": {"tool": TOOL, "version": TOOL_VERSION, "blender": bpy.app.version_string},
+        "viewpoints": {"source": "icosphere", "subdivisions": config.subdivisions, "count": config.views},
+        "render": {"engine": "CYCLES", "samples": config.samples, "denoise": config.denoise,
+                   "resolution": [config.resolution, config.resolution], "lighting": config.lighting,
+                   "seed": config.seed, "depth": config.depth, "adaptive_threshold": config.adaptive_threshold,
+                   "max_bounces": config.max_bounces, "fov_deg": config.fov_deg, "device": device},
+    }
+
+
+def _check_compatible(existing: dict, header: dict, out_dir: Path) -> None:
+    for key in ("viewpoints", "render"):
+        if existing.get(key) != header[key]:
+            raise OnboardingError(f"{out_dir}: the pack was made with {key} {existing.get(key)}, this run uses "
+                                  f"{header[key]}; onboard into a new folder or use the pack's settings")
+
+
+def _prepare(model, units: str, scene) -> _Model:
+    """Import a file (owned, removed afterwards) or take an existing mesh object; link it into the render scene."""
+    if isinstance(model, bpy.types.Object):
+        if model.type != "MESH" or len(model.data.vertices) == 0:
+            raise OnboardingError(f"object {model.name!r}: is not a mesh with vertices")
+        digest = hashlib.sha256(np.asarray(model.matrix_world).tobytes())
+        coords = np.empty(len(model.data.vertices) * 3, np.float32)
+        model.data.vertices.foreach_get("co", coords)
+        digest.update(coords.tobytes())
+        scene.collection.objects.link(model)
+        return _Model(model, model.name, digest.hexdigest(), False, f"object {model.name}")
+    path = Path(model)
+    obj = import_model(path, units)
+    for collection in list(obj.users_collection):
+        collection.objects.unlink(obj)
+    scene.collection.objects.link(obj)
+    return _Model(obj, path.stem, pack.sha256_file(path), True, f"{path.name}: {obj['cnos_units_reason']}")
+
+
+def _release(model: _Model, scene) -> None:
+    if model.owned:
+        mesh = model.obj.data
+        bpy.data.objects.remove(model.obj, do_unlink=True)
+        if mesh.users == 0:
+            bpy.data.meshes.remove(mesh)
+    elif model.obj.name in scene.collection.objects:
+        scene.collection.objects.unlink(model.obj)
+
+
+def _world_mesh_mm(obj, scene) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Evaluated mesh of the object in world coordinates (mm): vertices, triangles, sRGB vertex colours."""
+    evaluated = obj.evaluated_get(scene.view_layers[0].depsgraph)
+    mesh = evaluated.data
+    coords = np.empty(len(mesh.vertices) * 3, np.float64)
+    mesh.vertices.foreach_get("co", coords)
+    matrix = np.asarray(obj.matrix_world, dtype=np.float64)
+    vertices = (coords.reshape(-1, 3) @ matrix[:3, :3].T + matrix[:3, 3]) * 1000.0 * scene.unit_settings.scale_length
+    mesh.calc_loop_triangles()
+    triangles = np.empty(len(mesh.loop_triangles) * 3, np.int32)
+    mesh.loop_triangles.foreach_get("vertices", triangles)
+    return vertices, triangles.reshape(-1, 3), vertex_colors_uint8(evaluated)
+
+
+def _remove_scene(scene) -> None:
+    for obj in list(scene.collection.objects):
+        if obj.type in ("CAMERA", "LIGHT"):
+            data = obj.data
+            bpy.data.objects.remove(obj, do_unlink=True)
+            (bpy.data.cameras if isinstance(data, bpy.types.Camera) else bpy.data.lights).remove(data)
+    world = scene.world
+    bpy.data.scenes.remove(scene)
+    if world is not None and world.users == 0:
+        bpy.data.worlds.remove(world)
+
+
+def onboard_steps(models, out_dir, config: OnboardConfig | None = None, obj_ids=None):
+    """Generator: yields Progress after each step and returns the pack Path once it is written and renamed.
+
+    Closing it early (gen.close() or an exception) deletes the temporary folder; the previous pack is untouched.
+    """
+    config = config or OnboardConfig()
+    models = list(models)
+    if not models:
+        raise OnboardingError("no models to onboard")
+    out_dir = Path(out_dir)
+    existing = pack.check_output(out_dir)
+    ids = _resolve_ids(models, obj_ids, existing)
+    total = len(models) * config.views
+    yield Progress(0, total, f"onboarding {len(models)} model(s) into {out_dir}")
+    scene = create_render_scene(config)
+    header = _header(config, scene["cnos_device"])
+    if existing is not None:
+        _check_compatible(existing, header, out_dir)
+    tmp = None
+    try:
+        tmp = pack.start_temporary(out_dir, existing, set(ids))
+        lights = lighting.setup_lighting(scene, scene.camera)
+        directions = icosphere_viewpoints(config.subdivisions)
+        kept = [entry for entry in (existing or {}).get("objects", []) if entry["obj_id"] not in ids]
+        models_info = {k: v for k, v in pack.existing_models_info(tmp).items() if k not in ids}
+        K = camera_maths.framing_intrinsics(config.resolution, config.fov_deg)
+        done = 0
+        for model, obj_id in zip(models, ids):
+            prepared = _prepare(model, config.units, scene)
+            try:
+                yield Progress(done, total, f"obj {obj_id}: {prepared.note}")
+                vertices_mm, triangles, colours = _world_mesh_mm(prepared.obj, scene)
+                info = models_info_entry(vertices_mm)
+                centre_m = (vertices_mm.min(axis=0) + vertices_mm.max(axis=0)) / 2000.0
+                radius_m = float(np.linalg.norm(vertices_mm / 1000.0 - centre_m, axis=1).max())
+                distance = camera_maths.framing_distance(radius_m, config.fov_deg, config.margin)
+                scene.camera.data.clip_start = max(distance - 1.5 * radius_m, 1e-4)
+                scene.camera.data.clip_end = distance + 1.5 * radius_m
+                writer = pack.ObjectWriter(tmp, obj_id, config.depth)
+                images = []
+                for view_id, direction in enumerate(directions):
+                    lighting.apply_lighting(lights, config.lighting, config.seed, view_id)
+                    matrix = look_at(centre_m + distance * direction, centre_m)
+                    view = render_view(scene, matrix, K, config.resolution, config.resolution)
+                    R_w2c, t_w2c = camera_maths.cv_world_to_camera(matrix)
+                    writer.add_view(view_id, view, K, R_w2c, t_w2c * 1000.0)
+                    images.append(view.rgb)
+                    done += 1
+                    yield Progress(done, total, f"obj {obj_id}: view {view_id + 1}/{len(directions)}")
+                writer.finish(contact_sheet(images))
+                write_ply_mm(tmp / pack.model_file(obj_id), vertices_mm, triangles, colours)
+            finally:
+                _release(prepared, scene)
+            models_info[obj_id] = info
+            kept.append({"obj_id": obj_id, "name": prepared.name, "model": pack.model_file(obj_id),
+                         "source_sha256": prepared.source_sha256, "diameter_mm": info["diameter"],
+                         "views": config.views})
+        pack.write_manifest(tmp, header, kept, models_info)
+        pack.commit(tmp, out_dir)
+        tmp = None
+    finally:
+        if tmp is not None:
+            pack.discard(tmp)
+        _remove_scene(scene)
+    return out_dir
+
+
+def onboard(models, out_dir, config: OnboardConfig | None = None, obj_ids=None, progress=None) -> Path:
+    """Run onboard_steps to the end, calling progress(Progress) after each step; returns the pack path."""
+    steps = onboard_steps(models, out_dir, config, obj_ids)
+    while True:
+        try:
+            step = next(steps)
+        except StopIteration as finished:
+            return finished.value
+        if progress is not None:
+            progress(step)

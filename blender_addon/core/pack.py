@@ -1,0 +1,141 @@
+"""Template pack folders (template-pack.md): output checks, the temporary sibling, per-object files, commit."""
+
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from . import bop_format
+from .errors import OnboardingError
+from .exr import write_depth_exr
+from .png import write_png
+
+FORMAT, VERSION = "cnos-template-pack", 1
+MANIFEST = "pack.json"
+
+
+def object_folder(obj_id: int) -> str:
+    return f"templates/{obj_id:06d}"
+
+
+def model_file(obj_id: int) -> str:
+    return f"models/obj_{obj_id:06d}.ply"
+
+
+def read_manifest(pack: Path) -> dict:
+    """The pack.json of an existing pack, or OnboardingError naming it."""
+    path = pack / MANIFEST
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        raise OnboardingError(f"{path}: not a readable template pack manifest ({error})") from error
+    if manifest.get("format") != FORMAT or int(manifest.get("version", 0)) != VERSION:
+        raise OnboardingError(f"{path}: format {manifest.get('format')!r} version {manifest.get('version')!r} "
+                              f"is not {FORMAT!r} version {VERSION}")
+    return manifest
+
+
+def check_output(out_dir: Path) -> dict | None:
+    """The existing pack's manifest, None for a new pack; OnboardingError when writing there would damage something:
+    a path inside an existing pack, or an existing non-empty folder that is not a pack."""
+    for parent in out_dir.resolve().parents:
+        if (parent / MANIFEST).is_file():
+            raise OnboardingError(f"{out_dir}: is inside the template pack {parent}; choose a folder outside it")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise OnboardingError(f"{out_dir}: exists and is not a folder")
+    if out_dir.is_dir() and (out_dir / MANIFEST).is_file():
+        return read_manifest(out_dir)
+    if out_dir.is_dir() and any(out_dir.iterdir()):
+        raise OnboardingError(f"{out_dir}: exists, is not empty and is not a template pack (no {MANIFEST})")
+    return None
+
+
+def start_temporary(out_dir: Path, keep_from: dict | None, replaced_ids: set[int]) -> Path:
+    """A hidden sibling folder holding the previous pack (hard links) minus the objects being replaced."""
+    tmp = out_dir.parent / f".{out_dir.name}.partial-{uuid.uuid4().hex[:8]}"
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    if keep_from is None:
+        tmp.mkdir()
+        return tmp
+    skipped = {object_folder(i) for i in replaced_ids} | {model_file(i) for i in replaced_ids}
+
+    def ignore(folder, names):
+        relative = Path(folder).relative_to(out_dir)
+        return [name for name in names if (relative / name).as_posix() in skipped]
+
+    shutil.copytree(out_dir, tmp, ignore=ignore, copy_function=_link_or_copy)
+    return tmp
+
+
+def _link_or_copy(source, target):
+    try:
+        os.link(source, target)
+    except OSError:
+        shutil.copy2(source, target)
+
+
+def commit(tmp: Path, out_dir: Path) -> None:
+    """Swap the finished temporary folder into place; the previous pack is removed only after that."""
+    old = out_dir.parent / f".{out_dir.name}.previous-{uuid.uuid4().hex[:8]}"
+    if out_dir.exists():
+        os.rename(out_dir, old)
+    os.rename(tmp, out_dir)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def discard(tmp: Path) -> None:
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+def sha256_file(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+class ObjectWriter:
+    """Writes one object's templates/XXXXXX folder, view by view, then its three BOP JSON files."""
+
+    def __init__(self, pack: Path, obj_id: int, depth: bool):
+        self.obj_id, self.depth = obj_id, depth
+        self.folder = pack / object_folder(obj_id)
+        self.cameras, self.gts, self.infos = {}, {}, {}
+
+    def add_view(self, view_id: int, view, K, R_w2c, t_w2c_mm) -> None:
+        name = f"{view_id:06d}"
+        write_png(self.folder / "rgb" / f"{name}.png", view.rgb)
+        write_png(self.folder / "mask" / f"{name}.png", view.mask.astype(np.uint8) * 255)
+        if self.depth:
+            (self.folder / "depth").mkdir(parents=True, exist_ok=True)
+            write_depth_exr(self.folder / "depth" / f"{name}.exr", view.depth_mm)
+        key = str(view_id)
+        self.cameras[key] = bop_format.scene_camera_entry(K, R_w2c, t_w2c_mm)
+        self.gts[key] = [bop_format.scene_gt_entry(self.obj_id, R_w2c, t_w2c_mm)]
+        self.infos[key] = [bop_format.gt_info_entry(view.mask, view.mask, view.depth_mm > 0)]
+
+    def finish(self, sheet: np.ndarray) -> None:
+        bop_format.write_json_atomic(self.folder / "scene_camera.json", self.cameras)
+        bop_format.write_json_atomic(self.folder / "scene_gt.json", self.gts)
+        bop_format.write_json_atomic(self.folder / "scene_gt_info.json", self.infos)
+        write_png(self.folder / "contact_sheet.png", sheet)
+
+
+def write_manifest(pack: Path, header: dict, objects: list[dict], models_info: dict) -> None:
+    """pack.json (objects sorted by obj_id) and models/models_info.json."""
+    objects = sorted(objects, key=lambda entry: entry["obj_id"])
+    bop_format.write_json_atomic(pack / "models" / "models_info.json",
+                                 {str(k): models_info[k] for k in sorted(models_info)})
+    bop_format.write_json_atomic(pack / MANIFEST, {**header, "objects": objects}, bop_style=False)
+
+
+def existing_models_info(pack: Path) -> dict[int, dict]:
+    path = pack / "models" / "models_info.json"
+    if not path.is_file():
+        return {}
+    return {int(k): v for k, v in json.loads(path.read_text()).items()}
