@@ -83,12 +83,8 @@ def mesh_vertices(obj) -> np.ndarray:
     return coords.reshape(-1, 3)
 
 
-def import_model(path, units: str = "auto"):
-    """Import PLY/OBJ/glTF/GLB/STL as one mesh object in metres at the identity, materials ready.
-
-    The decision on units is stored on the object: obj["cnos_units"] ("mm" or "m") and obj["cnos_units_reason"].
-    Raises OnboardingError naming the file for anything that would not render correctly.
-    """
+def check_model_file(path) -> Path:
+    """Cheap checks before any import: a known extension, an existing, non-empty file."""
     path = Path(path)
     if path.suffix.lower() not in EXTENSIONS:
         raise OnboardingError(f"{path}: unknown model extension '{path.suffix}' (use {', '.join(EXTENSIONS)})")
@@ -96,6 +92,16 @@ def import_model(path, units: str = "auto"):
         raise OnboardingError(f"{path}: model file not found")
     if path.stat().st_size == 0:
         raise OnboardingError(f"{path}: model file is empty")
+    return path
+
+
+def import_model(path, units: str = "auto"):
+    """Import PLY/OBJ/glTF/GLB/STL as one mesh object in metres at the identity, materials ready.
+
+    The decision on units is stored on the object: obj["cnos_units"] ("mm" or "m") and obj["cnos_units_reason"].
+    Raises OnboardingError naming the file for anything that would not render correctly.
+    """
+    path = check_model_file(path)
     ply = read_ply_header(path) if path.suffix.lower() == ".ply" else None
     texture = None
     if ply and ply["texture"]:

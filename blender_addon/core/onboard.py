@@ -14,7 +14,7 @@ from .config import OnboardConfig
 from .contact_sheet import contact_sheet
 from .errors import OnboardingError
 from .materials import vertex_colors_uint8
-from .model_import import import_model
+from .model_import import check_model_file, import_model
 from .render import create_render_scene, render_view
 from .viewpoints import icosphere_viewpoints, look_at
 
@@ -139,6 +139,9 @@ def onboard_steps(models, out_dir, config: OnboardConfig | None = None, obj_ids=
     out_dir = Path(out_dir)
     existing = pack.check_output(out_dir)
     ids = _resolve_ids(models, obj_ids, existing)
+    for model in models:
+        if not isinstance(model, bpy.types.Object):
+            check_model_file(model)
     total = len(models) * config.views
     yield Progress(0, total, f"onboarding {len(models)} model(s) into {out_dir}")
     scene = create_render_scene(config)
