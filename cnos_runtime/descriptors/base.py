@@ -1,0 +1,67 @@
+"""The descriptor interface: a network that turns [N, 3, S, S] normalised crops into L2-normalised [N, C]."""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+
+import torch
+import torch.nn.functional as F
+
+from ..errors import CnosError
+
+RANDOM_WEIGHTS = "random"  # pass as `weights` for a seeded random initialisation (tests, timing)
+RANDOM_SEED = 0
+
+
+@contextmanager
+def seeded(seed: int = RANDOM_SEED):
+    """Deterministic random initialisation without touching the caller's global RNG state."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        yield
+
+
+class Descriptor:
+    """Batched, chunked (bounded memory) inference under `torch.inference_mode`.
+
+    On CUDA the input goes channels-last and runs under autocast (bf16 where supported, else fp16); the
+    result is always float32 on `device`, one L2-normalised row per crop. Subclasses implement `features`.
+    """
+
+    def __init__(self, name: str, model: torch.nn.Module, dim: int, weights_sha256: str,
+                 device: str | torch.device = "cpu", chunk_size: int = 16, input_size: int = 224):
+        self.name = name
+        self.dim = dim
+        self.weights_sha256 = weights_sha256
+        self.input_size = input_size
+        self.chunk_size = chunk_size
+        self.device = torch.device(device)
+        self.model = model.eval().to(self.device)
+        if self.device.type == "cuda":
+            self.model = self.model.to(memory_format=torch.channels_last)
+
+    def features(self, batch: torch.Tensor) -> torch.Tensor:
+        """Raw (unnormalised) features of one chunk already on `device`."""
+        raise NotImplementedError
+
+    def _autocast(self):
+        if self.device.type != "cuda":
+            return torch.autocast("cpu", enabled=False)
+        dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+        return torch.autocast("cuda", dtype=dtype)
+
+    def __call__(self, batch: torch.Tensor) -> torch.Tensor:
+        expected = (3, self.input_size, self.input_size)
+        if batch.ndim != 4 or tuple(batch.shape[1:]) != expected:
+            raise CnosError(f"{self.name}: expected crops [N, {', '.join(map(str, expected))}], got {list(batch.shape)}")
+        outputs = []
+        with torch.inference_mode(), self._autocast():
+            for chunk in batch.split(self.chunk_size):
+                chunk = chunk.to(self.device, non_blocking=True)
+                if self.device.type == "cuda":
+                    chunk = chunk.contiguous(memory_format=torch.channels_last)
+                outputs.append(F.normalize(self.features(chunk).float(), dim=-1))
+        return torch.cat(outputs) if outputs else torch.zeros((0, self.dim), device=self.device)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(name={self.name!r}, dim={self.dim}, device={str(self.device)!r})"

@@ -1,0 +1,74 @@
+"""DINOv2 ViT-S/B/L/G-14 through timm; the descriptor is `x_norm_clstoken` (final norm on the cls token).
+
+Official Meta checkpoints (`dinov2_vitl14_pretrain.pth`: `cls_token`, `pos_embed` at 37x37, `mask_token`,
+`blocks.N.ls1.gamma`, ViT-G's `mlp.w12`/`mlp.w3`) and timm checkpoints are both converted by timm's own
+`checkpoint_filter_fn`: it drops `mask_token`, renames the SwiGLU weights and resamples `pos_embed` (bicubic)
+to the 16x16 grid of a 224x224 input.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import timm
+import torch
+from timm.models.vision_transformer import checkpoint_filter_fn
+
+from ..errors import CnosError
+from ..weights import load_state_dict_safely, resolve_checkpoint, sha256_file
+from .base import RANDOM_SEED, RANDOM_WEIGHTS, Descriptor, seeded
+
+TIMM_MODELS = {
+    "dinov2_vits14": "vit_small_patch14_dinov2",
+    "dinov2_vitb14": "vit_base_patch14_dinov2",
+    "dinov2_vitl14": "vit_large_patch14_dinov2",
+    "dinov2_vitg14": "vit_giant_patch14_dinov2",
+}
+INPUT_SIZE = 224
+
+
+class DinoV2Descriptor(Descriptor):
+    def features(self, batch: torch.Tensor) -> torch.Tensor:
+        return self.model.forward_features(batch)[:, 0]  # normed tokens; index 0 = cls
+
+
+def _listing(keys: list[str], limit: int = 8) -> str:
+    shown = ", ".join(keys[:limit])
+    return f"{shown}{', ...' if len(keys) > limit else ''} ({len(keys)})"
+
+
+def load_dinov2_weights(model: torch.nn.Module, path: Path, name: str) -> None:
+    """Load a Meta or timm DINOv2 checkpoint into `model`; any key or shape mismatch raises CnosError."""
+    state = load_state_dict_safely(path)
+    try:
+        state = checkpoint_filter_fn(state, model, interpolation="bicubic", antialias=False)
+        result = model.load_state_dict(state, strict=False)
+    except (RuntimeError, KeyError, ValueError, TypeError, AttributeError) as error:
+        raise CnosError(f"{path}: checkpoint does not fit {name}: {str(error).strip().splitlines()[0]}") from None
+    if result.missing_keys or result.unexpected_keys:
+        raise CnosError(
+            f"{path}: checkpoint does not fit {name}: missing keys {_listing(result.missing_keys)}; "
+            f"unexpected keys {_listing(result.unexpected_keys)}"
+        )
+
+
+def build_dinov2(name: str, weights: str | Path | None = None, device: str = "cpu", chunk_size: int = 16,
+                 **model_overrides) -> DinoV2Descriptor:
+    """`weights`: a checkpoint path, None (the cache, downloading if needed) or RANDOM_WEIGHTS.
+
+    `model_overrides` go to `timm.create_model` (e.g. `depth=2` for a small model of the same class).
+    """
+    if name not in TIMM_MODELS:
+        raise CnosError(f"unknown DINOv2 variant {name!r}; known: {', '.join(TIMM_MODELS)}")
+    with seeded():
+        # init_values=1.0 as Meta's hub builds them: random weights then mix their input instead of being
+        # near-identity (timm's 1e-5 LayerScale init); loaded checkpoints overwrite gamma anyway.
+        model = timm.create_model(TIMM_MODELS[name], pretrained=False, img_size=INPUT_SIZE, num_classes=0,
+                                  **{"init_values": 1.0, **model_overrides})
+    if weights == RANDOM_WEIGHTS:
+        weights_sha256 = f"random-seed{RANDOM_SEED}"
+    else:
+        path = resolve_checkpoint(name, weights)
+        load_dinov2_weights(model, path, name)
+        weights_sha256 = sha256_file(path)
+    return DinoV2Descriptor(name, model, model.num_features, weights_sha256, device, chunk_size, INPUT_SIZE)
