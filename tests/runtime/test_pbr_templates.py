@@ -158,6 +158,11 @@ def test_pose_and_cropped_K_project_the_model_onto_the_template_mask(dataset, tm
             # The source mask is rasterised at about 25 px and then upscaled 2.3x: its edge pixels move by up
             # to one source pixel, about 2 px of the template's 40-px-wide object.
             assert iou > 0.85, (obj.obj_id, view.view_id, iou)
+            # A wrong principal point would shift the whole mask: the centroids agree to within one source
+            # pixel (template pixels divided by the crop's scale factor).
+            scale = view.K[0, 0] / K[0, 0]
+            shift = np.argwhere(projected).mean(0) - np.argwhere(mask).mean(0)
+            assert np.abs(shift).max() / scale < 1.0, (obj.obj_id, view.view_id, shift, scale)
 
 
 def test_depth_is_cropped_in_mm(dataset, tmp_path):
