@@ -56,7 +56,7 @@ class TableSpec:
     pattern_scale: float = 8.0  # checker cells per table side
     roughness: float = 0.6
     background_color: tuple[float, float, float] = (0.7, 0.72, 0.75)
-    background_strength: tuple[float, float] = (0.3, 0.8)
+    background_strength: tuple[float, float] = (0.15, 0.5)
 
 
 @dataclass(frozen=True)
@@ -64,7 +64,7 @@ class LightingSpec:
     """Point lights on a hemisphere above the table, re-drawn for every image."""
 
     count: tuple[int, int] = (2, 4)
-    energy: tuple[float, float] = (80.0, 300.0)  # W
+    energy: tuple[float, float] = (12.0, 40.0)  # W
     distance: tuple[float, float] = (700.0, 1400.0)  # mm from the table centre
     elevation: tuple[float, float] = (35.0, 85.0)
     radius: tuple[float, float] = (50.0, 200.0)  # mm, soft shadow size
