@@ -1,0 +1,241 @@
+"""Rendered scenes are consistent: masks, visib_fract, depth and poses of a tiny cnos-render-scene dataset."""
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from PIL import Image
+
+from blender_addon.core.errors import OnboardingError
+from blender_addon.core.scene_render import SceneSampler, build_scene, remove_scene, render_image, render_scene_steps
+from blender_addon.core.scene_spec import load_scene_spec
+from blender_addon.scene_cli import main as scene_cli
+from raster import iou, rasterise_depth
+
+ASSETS = Path(__file__).resolve().parents[2] / "scenes" / "assets"
+TARGETS = {1: "soup_can", 2: "cereal_box", 3: "mug", 4: "bracket"}
+
+SPEC = f"""
+name = "tiny"
+seed = 3
+[render]
+images = 2
+resolution = [128, 96]
+samples = 4
+denoise = false
+depth_scale = 0.1
+[camera]
+distance = [520.0, 560.0]
+elevation = [22.0, 30.0]
+fov = 55.0
+[placement]
+radius = 230.0
+gap = 0.0
+[[objects]]
+obj_id = 1
+model = "{ASSETS / 'soup_can.ply'}"
+instances = 2
+[[objects]]
+obj_id = 2
+model = "{ASSETS / 'cereal_box.ply'}"
+[[objects]]
+obj_id = 3
+model = "{ASSETS / 'mug.ply'}"
+[[objects]]
+obj_id = 4
+model = "{ASSETS / 'bracket.ply'}"
+[[distractors]]
+model = "{ASSETS / 'toy_block.ply'}"
+"""
+
+
+def write_spec(folder: Path, text: str = SPEC) -> Path:
+    path = folder / "scene.toml"
+    path.write_text(text)
+    return path
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """The tiny spec rendered once through the command line (2 images, 128 x 96 px, 4 samples)."""
+    folder = tmp_path_factory.mktemp("scene")
+    out = folder / "dataset"
+    assert scene_cli([str(write_spec(folder)), "--out", str(out)]) == 0
+    return out
+
+
+def scene_dir(dataset):
+    return dataset / "test" / "000001"
+
+
+def load(dataset, name):
+    return json.loads((scene_dir(dataset) / name).read_text())
+
+
+def read_mask(path):
+    return np.asarray(Image.open(path)) > 0
+
+
+def masks(dataset, im_id, gt_id):
+    folder = scene_dir(dataset)
+    name = f"{im_id:06d}_{gt_id:06d}.png"
+    return read_mask(folder / "mask_visib" / name), read_mask(folder / "mask" / name)
+
+
+def model(dataset, obj_id):
+    mesh = trimesh.load(dataset / "models" / f"obj_{obj_id:06d}.ply", process=False)
+    return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces)
+
+
+def test_layout_is_bop_and_distractors_are_absent(dataset):
+    models_info = json.loads((dataset / "models" / "models_info.json").read_text())
+    assert sorted(int(k) for k in models_info) == sorted(TARGETS)
+    assert sorted(p.name for p in (dataset / "models").glob("*.ply")) == [f"obj_{i:06d}.ply" for i in sorted(TARGETS)]
+    camera = json.loads((dataset / "camera.json").read_text())
+    assert (camera["width"], camera["height"], camera["depth_scale"]) == (128, 96, 0.1)
+    scene_gt = load(dataset, "scene_gt.json")
+    assert sorted(scene_gt) == ["0", "1"]
+    for entries in scene_gt.values():
+        # Five target instances (two cans); the toy block distractor is never annotated.
+        assert sorted(e["obj_id"] for e in entries) == [1, 1, 2, 3, 4]
+    for name in ("rgb", "depth"):
+        assert sorted(p.name for p in (scene_dir(dataset) / name).iterdir()) == ["000000.png", "000001.png"]
+    rgb = np.asarray(Image.open(scene_dir(dataset) / "rgb" / "000000.png"))
+    depth = np.asarray(Image.open(scene_dir(dataset) / "depth" / "000000.png"))
+    assert rgb.shape == (96, 128, 3) and rgb.dtype == np.uint8 and rgb.std() > 10
+    assert depth.shape == (96, 128) and depth.dtype == np.uint16
+    info = load(dataset, "scene_gt_info.json")
+    targets = json.loads((dataset / "test_targets_bop19.json").read_text())
+    for target in targets:
+        entries = zip(scene_gt[str(target["im_id"])], info[str(target["im_id"])])
+        expected = sum(gt["obj_id"] == target["obj_id"] and i["visib_fract"] >= 0.1 for gt, i in entries)
+        assert target["scene_id"] == 1 and target["inst_count"] == expected >= 1
+    assert {t["obj_id"] for t in targets} <= set(TARGETS)
+    assert not list(dataset.parent.glob(".dataset.*")), "the temporary folder was left behind"
+
+
+def test_visib_fract_and_boxes_come_from_the_masks(dataset):
+    info = load(dataset, "scene_gt_info.json")
+    partly_hidden = 0
+    for key, entries in info.items():
+        depth = np.asarray(Image.open(scene_dir(dataset) / "depth" / f"{int(key):06d}.png"))
+        for gt_id, entry in enumerate(entries):
+            visib, full = masks(dataset, int(key), gt_id)
+            assert not (visib & ~full).any(), "a visible pixel outside the amodal mask"
+            assert entry["px_count_all"] == full.sum() and entry["px_count_visib"] == visib.sum()
+            assert entry["px_count_valid"] == (full & (depth > 0)).sum()
+            assert entry["visib_fract"] == pytest.approx(visib.sum() / full.sum())
+            ys, xs = np.nonzero(full)
+            assert entry["bbox_obj"] == [xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1]
+            partly_hidden += 0.0 < entry["visib_fract"] < 1.0
+    assert partly_hidden >= 1, "the test scene should contain occlusions"
+
+
+def test_poses_reproject_the_models_onto_their_masks(dataset):
+    scene_gt, cameras = load(dataset, "scene_gt.json"), load(dataset, "scene_camera.json")
+    for key, entries in scene_gt.items():
+        K = np.array(cameras[key]["cam_K"]).reshape(3, 3)
+        for gt_id, entry in enumerate(entries):
+            R, t = np.array(entry["cam_R_m2c"]).reshape(3, 3), np.array(entry["cam_t_m2c"])
+            projected = rasterise_depth(*model(dataset, entry["obj_id"]), K, R, t, (96, 128)) > 0
+            _, full = masks(dataset, int(key), gt_id)
+            assert full.sum() > 100
+            assert iou(projected, full) >= 0.95, (key, gt_id, entry["obj_id"])
+
+
+def test_depth_matches_the_projected_models(dataset):
+    scene_gt, cameras = load(dataset, "scene_gt.json"), load(dataset, "scene_camera.json")
+    for key, entries in scene_gt.items():
+        im_id = int(key)
+        K = np.array(cameras[key]["cam_K"]).reshape(3, 3)
+        scale = cameras[key]["depth_scale"]
+        depth = np.asarray(Image.open(scene_dir(dataset) / "depth" / f"{im_id:06d}.png")).astype(np.float64) * scale
+        for gt_id, entry in enumerate(entries):
+            R, t = np.array(entry["cam_R_m2c"]).reshape(3, 3), np.array(entry["cam_t_m2c"])
+            expected = rasterise_depth(*model(dataset, entry["obj_id"]), K, R, t, depth.shape)
+            visib, _ = masks(dataset, im_id, gt_id)
+            error = np.abs(depth[visib] - expected[visib])
+            assert visib.sum() > 0 and (expected[visib] > 0).all()
+            # 16-bit PNG at depth_scale 0.1 quantises to 0.05 mm; allow a little for silhouette pixels.
+            assert np.median(error) <= 0.1 and np.percentile(error, 95) < 1.0, (key, gt_id, error.max())
+
+
+def test_masks_match_the_object_index_pass_and_renders_are_reproducible(dataset, tmp_path):
+    spec = load_scene_spec(write_spec(tmp_path))
+    built = build_scene(spec)
+    try:
+        image = render_image(built, spec, SceneSampler(spec), 0)
+    finally:
+        remove_scene(built)
+    index = image.object_index
+    target_indices = [inst.pass_index for inst in built.targets]
+    distractor_index = next(inst.pass_index for inst in built.instances if inst.obj_id is None)
+    assert (index == distractor_index).sum() > 0, "the distractor should be in view"
+    union = np.zeros(index.shape, int)
+    for gt_id, pass_index in enumerate(target_indices):
+        visib, full = masks(dataset, 0, gt_id)
+        assert np.array_equal(visib, index == pass_index)
+        assert np.array_equal(visib, image.masks_visib[gt_id]) and np.array_equal(full, image.masks_all[gt_id])
+        union += visib
+    assert union.max() == 1, "visible masks overlap"
+    assert not union[index == distractor_index].any() and not union[index == 0].any()
+    assert np.array_equal(image.rgb, np.asarray(Image.open(scene_dir(dataset) / "rgb" / "000000.png")))
+
+
+def test_stopping_early_leaves_the_previous_dataset_untouched(dataset, tmp_path):
+    spec = load_scene_spec(write_spec(tmp_path)).with_overrides(images=1)
+    before = sorted(p.relative_to(dataset) for p in dataset.rglob("*"))
+    steps = render_scene_steps(spec, dataset)
+    first = next(steps)
+    assert (first.done, first.total) == (0, 1)
+    steps.close()
+    assert sorted(p.relative_to(dataset) for p in dataset.rglob("*")) == before
+    assert not [p for p in dataset.parent.iterdir() if p.name.startswith(".dataset")]
+
+
+def test_refuses_to_replace_a_folder_that_is_not_a_rendered_dataset(tmp_path):
+    precious = tmp_path / "photos"
+    precious.mkdir()
+    (precious / "holiday.jpg").write_bytes(b"\xff\xd8")
+    spec = load_scene_spec(write_spec(tmp_path))
+    with pytest.raises(OnboardingError, match="photos.*not a rendered scene dataset"):
+        next(render_scene_steps(spec, precious))
+    assert os.listdir(precious) == ["holiday.jpg"]
+
+
+def test_train_pbr_split(tmp_path):
+    text = f"""
+split = "train_pbr"
+[render]
+images = 2
+resolution = [64, 64]
+samples = 2
+denoise = false
+[camera]
+distance = [600.0, 650.0]
+[placement]
+orientation = "random"
+rearrange_every = 1
+[[objects]]
+obj_id = 7
+model = "{ASSETS / 'ring.ply'}"
+"""
+    out = tmp_path / "pbr"
+    assert scene_cli([str(write_spec(tmp_path, text)), "--out", str(out), "--seed", "5"]) == 0
+    folder = out / "train_pbr" / "000000"
+    scene_gt = json.loads((folder / "scene_gt.json").read_text())
+    info = json.loads((folder / "scene_gt_info.json").read_text())
+    assert [e["obj_id"] for e in scene_gt["0"]] == [7] and info["0"][0]["visib_fract"] == 1.0
+    cameras = json.loads((folder / "scene_camera.json").read_text())
+    world_rotations = [np.array(cameras[k]["cam_R_w2c"]).reshape(3, 3).T @ np.array(scene_gt[k][0]["cam_R_m2c"])
+                       .reshape(3, 3) for k in ("0", "1")]
+    # rearrange_every = 1 with random orientations: the model's rotation in the world changes between images.
+    angle = np.arccos(np.clip((np.trace(world_rotations[0].T @ world_rotations[1]) - 1) / 2, -1, 1))
+    assert np.degrees(angle) > 5.0
+    for R in world_rotations:
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.linalg.det(R) == pytest.approx(1.0)
+    assert not (out / "test_targets_bop19.json").exists()
+    assert json.loads((out / "render_info.json").read_text())["seed"] == 5
