@@ -27,26 +27,33 @@ _SAM = "https://dl.fbaipublicfiles.com/segment_anything"
 
 @dataclass(frozen=True)
 class Checkpoint:
-    """A downloadable checkpoint. `sha256` is None where the publisher gives no checksum (Meta's DINOv2
-    files): the download then records the digest it got next to the file (`<file>.sha256`)."""
+    """A downloadable checkpoint and the sha256 of the published file."""
 
     filename: str
     url: str
-    sha256: str | None = None
+    sha256: str
 
 
+def _dinov2(variant: str, sha256: str) -> Checkpoint:
+    filename = f"dinov2_{variant}_pretrain.pth"
+    return Checkpoint(filename, f"{_DINOV2}/dinov2_{variant}/{filename}", sha256)
+
+
+# Meta and Ultralytics publish no checksums; these digests of the official files agree across many
+# independent projects that pin them (e.g. refiners' DINOv2 conversion scripts, micro-sam's SAM registry).
 CHECKPOINTS = {
-    "dinov2_vits14": Checkpoint("dinov2_vits14_pretrain.pth", f"{_DINOV2}/dinov2_vits14/dinov2_vits14_pretrain.pth"),
-    "dinov2_vitb14": Checkpoint("dinov2_vitb14_pretrain.pth", f"{_DINOV2}/dinov2_vitb14/dinov2_vitb14_pretrain.pth"),
-    "dinov2_vitl14": Checkpoint("dinov2_vitl14_pretrain.pth", f"{_DINOV2}/dinov2_vitl14/dinov2_vitl14_pretrain.pth"),
-    "dinov2_vitg14": Checkpoint("dinov2_vitg14_pretrain.pth", f"{_DINOV2}/dinov2_vitg14/dinov2_vitg14_pretrain.pth"),
+    "dinov2_vits14": _dinov2("vits14", "b938bf1bc15cd2ec0feacfe3a1bb553fe8ea9ca46a7e1d8d00217f29aef60cd9"),
+    "dinov2_vitb14": _dinov2("vitb14", "0b8b82f85de91b424aded121c7e1dcc2b7bc6d0adeea651bf73a13307fad8c73"),
+    "dinov2_vitl14": _dinov2("vitl14", "d5383ea8f4877b2472eb973e0fd72d557c7da5d3611bd527ceeb1d7162cbf428"),
+    "dinov2_vitg14": _dinov2("vitg14", "baf8467e50af277596bbbafa06887c177ee899ab46033649c383577d7e9309d3"),
     "sam_vit_h": Checkpoint("sam_vit_h_4b8939.pth", f"{_SAM}/sam_vit_h_4b8939.pth",
                             "a7bf3b02f3ebf1267aba913ff637d9a2d5c33d3173bb679e46d9f338c26f262e"),
     "sam_vit_l": Checkpoint("sam_vit_l_0b3195.pth", f"{_SAM}/sam_vit_l_0b3195.pth",
                             "3adcc4315b642a4d2101128f611684e8734c41232a17c648ed1693702a49a622"),
     "sam_vit_b": Checkpoint("sam_vit_b_01ec64.pth", f"{_SAM}/sam_vit_b_01ec64.pth",
                             "ec2df62732614e57411cdcf32a23ffdf28910380d03139ee0f4fcbe91eb8c912"),
-    "fastsam_x": Checkpoint("FastSAM-x.pt", "https://github.com/ultralytics/assets/releases/download/v8.2.0/FastSAM-x.pt"),
+    "fastsam_x": Checkpoint("FastSAM-x.pt", "https://github.com/ultralytics/assets/releases/download/v8.2.0/FastSAM-x.pt",
+                            "752cadc2828edb1cd4bc4f9eb587100631af06ea2108f4c9ed56df4755701e76"),
 }
 
 
@@ -84,7 +91,7 @@ def download(checkpoint: Checkpoint, destination: Path, progress: bool = True) -
         with os.fdopen(handle, "wb") as out:
             _fetch(checkpoint.url, out, progress)
         digest = sha256_file(temp)
-        if checkpoint.sha256 is not None and digest != checkpoint.sha256:
+        if digest != checkpoint.sha256:
             raise CnosError(f"{checkpoint.url}: downloaded file has sha256 {digest}, expected {checkpoint.sha256}; "
                             "the download is corrupt or the file changed upstream")
         os.replace(temp, destination)
@@ -95,8 +102,6 @@ def download(checkpoint: Checkpoint, destination: Path, progress: bool = True) -
         ) from None
     finally:
         temp.unlink(missing_ok=True)
-    if checkpoint.sha256 is None:
-        destination.with_name(destination.name + ".sha256").write_text(f"{digest}  {destination.name}\n")
     return destination
 
 

@@ -73,20 +73,24 @@ def test_cnos_offline_never_touches_network(monkeypatch, isolated_cache):
         resolve_checkpoint("dinov2_vits14")
 
 
-def test_download_uses_official_url_and_records_digest(monkeypatch, isolated_cache):
+def test_download_uses_official_url_and_pinned_sha256(monkeypatch, isolated_cache):
     calls = []
 
     def fake_fetch(url, out, progress):
         calls.append(url)
-        out.write(b"dinov2 bytes")
+        out.write(b"not the real dinov2 file")
 
     monkeypatch.setattr(weights, "_fetch", fake_fetch)
-    path = resolve_checkpoint("dinov2_vits14", progress=False)
-    assert calls == [CHECKPOINTS["dinov2_vits14"].url]
-    assert path == isolated_cache / "dinov2_vits14_pretrain.pth" and path.read_bytes() == b"dinov2 bytes"
-    digest = hashlib.sha256(b"dinov2 bytes").hexdigest()
-    assert (isolated_cache / "dinov2_vits14_pretrain.pth.sha256").read_text().split()[0] == digest
-    assert resolve_checkpoint("dinov2_vits14") == path and len(calls) == 1  # second time: from the cache
+    with pytest.raises(CnosError, match=r"downloaded file has sha256 .* expected b938bf1b"):
+        resolve_checkpoint("dinov2_vits14", progress=False)
+    assert calls == ["https://dl.fbaipublicfiles.com/dinov2/dinov2_vits14/dinov2_vits14_pretrain.pth"]
+    assert list(isolated_cache.iterdir()) == []
+
+
+def test_every_checkpoint_has_a_sha256():
+    for checkpoint in CHECKPOINTS.values():
+        assert len(checkpoint.sha256) == 64 and int(checkpoint.sha256, 16) >= 0
+        assert checkpoint.url.endswith("/" + checkpoint.filename)
 
 
 def test_download_checks_sha256(monkeypatch, isolated_cache):
@@ -95,6 +99,9 @@ def test_download_checks_sha256(monkeypatch, isolated_cache):
                                                              hashlib.sha256(payload).hexdigest()))
     monkeypatch.setattr(weights, "_fetch", lambda url, out, progress: out.write(payload))
     assert resolve_checkpoint("sam_vit_b", progress=False).read_bytes() == payload
+    monkeypatch.setattr(weights, "_fetch", lambda url, out, progress: pytest.fail("cached file not reused"))
+    assert resolve_checkpoint("sam_vit_b").read_bytes() == payload
+    monkeypatch.setattr(weights, "_fetch", lambda url, out, progress: out.write(payload))
 
     monkeypatch.setitem(CHECKPOINTS, "sam_vit_l", Checkpoint("sam_l.pth", "https://example.invalid/sam_l.pth",
                                                              "0" * 64))
