@@ -10,69 +10,73 @@ import argparse
 import sys
 from pathlib import Path
 
+if not __package__:  # run by `blender -b -P blender_addon/scene_cli.py`: make the package importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    __package__ = "blender_addon"
+
+from .cli import _argv, _quiet_stdout  # noqa: E402  (the onboarding CLI's argv and stdout handling)
+from .core.errors import OnboardingError  # noqa: E402
+
+PROG = "cnos-render-scene"
+
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="cnos-render-scene", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     parser.add_argument("spec", type=Path, help="scene spec (TOML), e.g. scenes/tabletop.toml")
     parser.add_argument("--out", type=Path, required=True, help="dataset folder to write (replaced atomically)")
     parser.add_argument("--images", type=int, help="number of images (default: the spec's render.images)")
     parser.add_argument("--samples", type=int, help="Cycles samples (default: the spec's render.samples)")
-    parser.add_argument("--seed", type=int, help="random seed of placement, cameras and lights (default: the spec's)")
+    parser.add_argument("--seed", type=int, help="seed of placement, cameras and lights (default: the spec's)")
     return parser
 
 
 def _progress_bar(total: int):
-    """tqdm in a terminal; plain lines inside Blender's own Python, which has no tqdm."""
     try:
         from tqdm import tqdm
-    except ImportError:
+    except ImportError:  # Blender's own Python has no tqdm
         return None
-    return tqdm(total=total, unit="image", desc="render-scene")
+    return tqdm(total=total, unit="image", file=sys.stderr, dynamic_ncols=True)
 
 
-def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    from .core.errors import OnboardingError
+def run(args) -> tuple[Path, object]:
+    """Render the dataset with a progress bar; returns its path and the spec used."""
     from .core.scene_render import render_scene_steps
     from .core.scene_spec import load_scene_spec
 
+    spec = load_scene_spec(args.spec).with_overrides(images=args.images, samples=args.samples, seed=args.seed)
+    steps = render_scene_steps(spec, args.out)
+    bar = _progress_bar(spec.render.images)
     try:
-        spec = load_scene_spec(args.spec).with_overrides(images=args.images, samples=args.samples, seed=args.seed)
-        steps = render_scene_steps(spec, args.out)
-        bar = _progress_bar(spec.render.images)
-        try:
+        with _quiet_stdout():
             while True:
                 try:
                     step = next(steps)
-                except StopIteration as stop:
-                    out = stop.value
-                    break
+                except StopIteration as finished:
+                    return finished.value, spec
                 if bar is not None:
-                    bar.n = step.done
+                    bar.update(step.done - bar.n)
                     bar.set_postfix_str(step.message, refresh=True)
                 else:
-                    print(f"[{step.done}/{step.total}] {step.message}", flush=True)
-        finally:
-            steps.close()
-            if bar is not None:
-                bar.close()
+                    print(f"{PROG}: {step.done}/{step.total} {step.message}", file=sys.stderr)
+    finally:
+        steps.close()
+        if bar is not None:
+            bar.close()
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(_argv(argv))
+    try:
+        out, spec = run(args)
     except OnboardingError as error:
-        print(f"cnos-render-scene: error: {error}", file=sys.stderr)
+        print(f"{PROG}: error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("cnos-render-scene: stopped; nothing was written", file=sys.stderr)
+        print(f"{PROG}: interrupted, previous dataset left unchanged", file=sys.stderr)
         return 130
-    print(f"wrote {spec.split} split of {spec.name} ({spec.render.images} images) to {out}")
+    print(f"{out} ({spec.split} split, {spec.render.images} images of {spec.name})")
     return 0
 
 
-def _blender_argv() -> list[str]:
-    """Arguments after '--' when run as `blender -b -P scene_cli.py -- ...`."""
-    return sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
-
-
 if __name__ == "__main__":
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from blender_addon.scene_cli import main as package_main
-
-    sys.exit(package_main(_blender_argv()))
+    sys.exit(main())
