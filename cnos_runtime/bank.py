@@ -47,6 +47,21 @@ class Bank:
         """The preprocessing the templates went through; proposals must be cropped the same way."""
         return PreprocessConfig(**self.metadata["preprocess"])
 
+    def check_descriptor(self, expected: str | Descriptor, source: str = "the bank") -> None:
+        """Refuse a descriptor other than the one that built the bank: a name, or a Descriptor whose weights,
+        input size and width must match too. `source` (e.g. the bank's path) starts the message."""
+        name = expected if isinstance(expected, str) else expected.name
+        rebuild = f"rebuild the bank with `cnos bank PACK --descriptor {name}`"
+        if self.metadata.get("descriptor") != name:
+            raise CnosError(f"{source}: bank was built with descriptor {self.metadata.get('descriptor')!r}, not "
+                            f"{name!r}; their features are not comparable; {rebuild}")
+        if isinstance(expected, Descriptor):
+            for key, value in (("weights_sha256", expected.weights_sha256), ("input_size", expected.input_size),
+                               ("descriptor_dim", expected.dim)):
+                if self.metadata.get(key) != value:
+                    raise CnosError(f"{source}: bank {key} is {self.metadata.get(key)!r} but the {name} descriptor "
+                                    f"has {value!r}; {rebuild} and these weights")
+
 
 def _object_descriptors(obj, descriptor: Descriptor, config: PreprocessConfig) -> torch.Tensor:
     masks = obj.load_masks()
@@ -115,20 +130,6 @@ def _read(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     return tensors, metadata
 
 
-def _check_descriptor(path: Path, metadata: dict[str, Any], expected: str | Descriptor) -> None:
-    name = expected if isinstance(expected, str) else expected.name
-    built_with = metadata.get("descriptor")
-    rebuild = f"rebuild the bank with `cnos bank PACK --descriptor {name}`"
-    if built_with != name:
-        raise CnosError(f"{path}: bank was built with descriptor {built_with!r}, not {name!r}; "
-                        f"their features are not comparable; {rebuild}")
-    if isinstance(expected, Descriptor):
-        for key, value in (("weights_sha256", expected.weights_sha256), ("input_size", expected.input_size)):
-            if metadata.get(key) != value:
-                raise CnosError(f"{path}: bank {key} is {metadata.get(key)!r} but the {name} descriptor has "
-                                f"{value!r}; {rebuild} and these weights")
-
-
 def load_bank(path: str | Path, expected_descriptor: str | Descriptor | None = None) -> Bank:
     """Read a bank; with `expected_descriptor` (a name, or a Descriptor to check its weights too) refuse a
     bank built with anything else. Corrupt or foreign files raise CnosError naming them."""
@@ -145,6 +146,7 @@ def load_bank(path: str | Path, expected_descriptor: str | Descriptor | None = N
     if descriptors.shape[2] != metadata.get("descriptor_dim"):
         raise CnosError(f"{path}: descriptors are {descriptors.shape[2]}-d, metadata says "
                         f"{metadata.get('descriptor_dim')}")
+    bank = Bank(descriptors, [int(obj_id) for obj_id in obj_ids], metadata)
     if expected_descriptor is not None:
-        _check_descriptor(path, metadata, expected_descriptor)
-    return Bank(descriptors, [int(obj_id) for obj_id in obj_ids], metadata)
+        bank.check_descriptor(expected_descriptor, source=str(path))
+    return bank

@@ -77,3 +77,21 @@ def test_corrupt_file_names_file(tmp_path):
 def test_missing_file_names_file(tmp_path):
     with pytest.raises(CnosError, match=r"nothere\.jpg.*not found"):
         load_rgb(tmp_path / "nothere.jpg")
+
+
+def test_real_photos_match_an_independent_decoder(shared_real):
+    for path in (shared_real / "cnos_demo" / "bba_sauce_rgb.png", shared_real / "lm_example" / "rgb.png"):
+        with Image.open(path) as image:
+            expected = np.asarray(image.convert("RGB"))
+        loaded = load_rgb(path)
+        assert loaded.shape == (480, 640, 3)
+        np.testing.assert_array_equal(loaded, expected)
+
+
+def test_real_16_bit_depth_is_scaled(shared_real):
+    path = shared_real / "lm_example" / "depth.png"
+    with Image.open(path) as image:
+        raw = np.asarray(image).astype(np.int64)
+    assert raw.max() > 255  # really 16-bit
+    loaded = load_rgb(path)
+    np.testing.assert_array_equal(loaded[..., 0], np.round(raw * 255 / 65535).astype(np.uint8))
