@@ -2,6 +2,8 @@
 
 import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +14,7 @@ from PIL import Image
 from blender_addon.core.errors import OnboardingError
 from blender_addon.core.scene_render import SceneSampler, build_scene, remove_scene, render_image, render_scene_steps
 from blender_addon.core.scene_spec import load_scene_spec
+from blender_addon import scene_cli as scene_cli_module
 from blender_addon.scene_cli import main as scene_cli
 from raster import iou, rasterise_depth
 
@@ -30,7 +33,7 @@ depth_scale = 0.1
 [camera]
 distance = [520.0, 560.0]
 elevation = [22.0, 30.0]
-fov = 55.0
+K = [[150.0, 0.0, 60.0], [0.0, 150.0, 50.0], [0.0, 0.0, 1.0]]  # given, off-centre principal point
 [placement]
 radius = 230.0
 gap = 0.0
@@ -96,6 +99,7 @@ def test_layout_is_bop_and_distractors_are_absent(dataset):
     assert sorted(p.name for p in (dataset / "models").glob("*.ply")) == [f"obj_{i:06d}.ply" for i in sorted(TARGETS)]
     camera = json.loads((dataset / "camera.json").read_text())
     assert (camera["width"], camera["height"], camera["depth_scale"]) == (128, 96, 0.1)
+    assert (camera["fx"], camera["fy"], camera["cx"], camera["cy"]) == (150.0, 150.0, 60.0, 50.0)
     scene_gt = load(dataset, "scene_gt.json")
     assert sorted(scene_gt) == ["0", "1"]
     for entries in scene_gt.values():
@@ -224,7 +228,13 @@ obj_id = 7
 model = "{ASSETS / 'ring.ply'}"
 """
     out = tmp_path / "pbr"
-    assert scene_cli([str(write_spec(tmp_path, text)), "--out", str(out), "--seed", "5"]) == 0
+    # Run as a script, the way `blender -b -P blender_addon/scene_cli.py -- ...` runs it (no package context).
+    script = Path(scene_cli_module.__file__)
+    done = subprocess.run([sys.executable, str(script), "--", str(write_spec(tmp_path, text)), "--out", str(out),
+                           "--seed", "5"], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    camera = json.loads((out / "camera.json").read_text())
+    assert camera["fx"] == pytest.approx(32.0 / np.tan(np.radians(45.0 / 2))) and camera["cx"] == 31.5
     folder = out / "train_pbr" / "000000"
     scene_gt = json.loads((folder / "scene_gt.json").read_text())
     info = json.loads((folder / "scene_gt_info.json").read_text())
