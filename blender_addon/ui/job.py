@@ -76,6 +76,10 @@ class TemplateJob:
         self.model_count = len(models)
         self._steps = onboard_steps(models, self.out_dir, config, obj_ids=obj_ids)
         self.pack: Path | None = None
+        # the core's icosphere helper is a bpy.ops primitive, which deselects everything: give it back afterwards
+        self._view_layer = context.view_layer
+        self._selection = list(context.selected_objects)
+        self._active = context.view_layer.objects.active
 
     def step(self):
         """Render the next view; returns its Progress, or None once the pack is written (then `self.pack`)."""
@@ -83,7 +87,11 @@ class TemplateJob:
             return next(self._steps)
         except StopIteration as finished:
             self.pack = finished.value
+            self._restore_selection()
             return None
+        except BaseException:
+            self._restore_selection()
+            raise
 
     def run(self, on_progress=None) -> Path:
         """Render every view; on any exception the generator is closed, so nothing is left half-written."""
@@ -99,6 +107,18 @@ class TemplateJob:
     def cancel(self) -> None:
         """Stop the render: the generator removes its temporary folder; the previous pack stays intact."""
         self._steps.close()
+        self._restore_selection()
+
+    def _restore_selection(self) -> None:
+        for obj in self._selection:
+            try:
+                obj.select_set(True, view_layer=self._view_layer)
+            except ReferenceError:  # removed meanwhile
+                continue
+        try:
+            self._view_layer.objects.active = self._active
+        except ReferenceError:
+            pass
 
 
 class ProgressDisplay:

@@ -58,6 +58,13 @@ def _snapshot(folder):
             for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
+def _dilate(masks):
+    """Masks [N, H, W] grown by one pixel (3x3)."""
+    padded = np.pad(masks, ((0, 0), (1, 1), (1, 1)))
+    h, w = masks.shape[1:]
+    return np.any([padded[:, dy:dy + h, dx:dx + w] for dy in range(3) for dx in range(3)], axis=0)
+
+
 def _registered() -> list[bool]:
     return [cls.is_registered for cls in CLASSES] + [
         hasattr(bpy.types.Scene, "cnos"), _on_load_post in bpy.app.handlers.load_post]
@@ -139,7 +146,7 @@ def test_render_operator_writes_a_pack_of_the_selected_object(addon, cone, tmp_p
     masks, rgbs = obj.load_masks(), obj.load_rgbs()
     assert masks.shape == (12, 48, 48) and rgbs.shape == (12, 48, 48, 3)
     assert masks.any(axis=(1, 2)).all() and not masks.all(axis=(1, 2)).any()
-    assert rgbs[~masks].max() <= 8  # black background
+    assert rgbs[~_dilate(masks)].max() <= 8  # black background (anti-aliased edges aside)
     assert rgbs[masks].mean() > 20  # a lit object
     manifest = json.loads((out_dir / "pack.json").read_text())
     assert manifest["render"]["samples"] == 2 and manifest["render"]["resolution"] == [48, 48]
@@ -182,7 +189,8 @@ def test_render_from_a_models_folder(addon, shared_real, tmp_path):
     models.mkdir()
     (models / "obj_000005.ply").symlink_to(shared_real / "lm_example" / "obj_000005.ply")
     _tiny(addon, tmp_path / "pack", source="FOLDER", models_dir=str(models), obj_ids="5")
-    assert bpy.ops.cnos.render_templates() == {"FINISHED"}
+    # without a window (background mode) invoking falls back to the synchronous execute path
+    assert bpy.ops.cnos.render_templates("INVOKE_DEFAULT") == {"FINISHED"}
     manifest = json.loads((tmp_path / "pack" / "pack.json").read_text())
     assert [entry["obj_id"] for entry in manifest["objects"]] == [5]
     assert manifest["objects"][0]["views"] == 12
@@ -194,7 +202,7 @@ def test_cancelled_render_leaves_the_previous_pack_intact(addon, cone, tmp_path)
     assert bpy.ops.cnos.render_templates() == {"FINISHED"}
     before = _snapshot(out_dir)
 
-    addon.samples = 3  # a re-render that the user cancels after two views (what Esc does in the modal loop)
+    cone.scale = (1.5, 1.5, 1.5)  # a changed model re-rendered, cancelled after two views (what Esc does)
     job = TemplateJob(bpy.context)
     assert job.step() is not None and job.step() is not None
     job.cancel()
