@@ -12,7 +12,8 @@ import trimesh
 from PIL import Image
 
 from blender_addon.core.errors import OnboardingError
-from blender_addon.core.scene_render import SceneSampler, build_scene, remove_scene, render_image, render_scene_steps
+from blender_addon.core.scene_build import build_scene, remove_scene
+from blender_addon.core.scene_render import SceneSampler, render_image, render_scene_steps
 from blender_addon.core.scene_spec import load_scene_spec
 from blender_addon import scene_cli as scene_cli_module
 from blender_addon.scene_cli import main as scene_cli

@@ -1,0 +1,142 @@
+"""The Blender side of a scene spec: imported instances (meshes shared), the table, the world, the camera K.
+
+World frame: table plane z = 0, +Z up; metres inside Blender, mm in everything this module returns.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import bpy
+import numpy as np
+
+from .config import OnboardConfig
+from .model_import import import_model, mesh_vertices
+from .placement import PlacementModel
+from .render import create_render_scene
+from .scene_spec import SceneSpec
+
+
+@dataclass
+class Instance:
+    """One copy of a model in the scene; ``obj_id`` None marks a distractor."""
+
+    obj: object  # bpy.types.Object
+    obj_id: int | None
+    pass_index: int
+    placement: PlacementModel
+
+
+@dataclass
+class BuiltScene:
+    """The Blender side of a scene spec, ready to render image after image."""
+
+    scene: object  # bpy.types.Scene
+    instances: list[Instance]
+    table: object
+    models: dict[int, object]  # obj_id -> the imported object (for models/)
+    K: np.ndarray
+    width: int
+    height: int
+
+    @property
+    def targets(self) -> list[Instance]:
+        return [inst for inst in self.instances if inst.obj_id is not None]
+
+
+def derived_intrinsics(spec: SceneSpec) -> np.ndarray:
+    """K from the spec, or from its horizontal fov with the principal point at the image centre."""
+    if spec.camera.K is not None:
+        return np.array(spec.camera.K, dtype=np.float64)
+    width, height = spec.render.resolution
+    f = (width / 2) / math.tan(math.radians(spec.camera.fov) / 2)
+    return np.array([[f, 0.0, (width - 1) / 2], [0.0, f, (height - 1) / 2], [0.0, 0.0, 1.0]])
+
+
+def mesh_triangles(obj) -> np.ndarray:
+    mesh = obj.data
+    mesh.calc_loop_triangles()
+    triangles = np.empty(len(mesh.loop_triangles) * 3, np.int32)
+    mesh.loop_triangles.foreach_get("vertices", triangles)
+    return triangles.reshape(-1, 3)
+
+
+def _link_only_to(obj, scene) -> None:
+    for collection in list(obj.users_collection):
+        collection.objects.unlink(obj)
+    scene.collection.objects.link(obj)
+
+
+def _table(scene, spec: SceneSpec):
+    half = spec.table.size / 2000.0
+    mesh = bpy.data.meshes.new("CNOS table")
+    mesh.from_pydata([(-half, -half, 0), (half, -half, 0), (half, half, 0), (-half, half, 0)], [], [(0, 1, 2, 3)])
+    material = bpy.data.materials.new("CNOS table")
+    material.use_nodes = True
+    nodes, links = material.node_tree.nodes, material.node_tree.links
+    bsdf = next(node for node in nodes if node.type == "BSDF_PRINCIPLED")
+    bsdf.inputs["Roughness"].default_value = spec.table.roughness
+    if spec.table.pattern == "checker":
+        coords, checker = nodes.new("ShaderNodeTexCoord"), nodes.new("ShaderNodeTexChecker")
+        checker.inputs["Scale"].default_value = spec.table.pattern_scale
+        checker.inputs["Color1"].default_value = (*spec.table.color, 1.0)
+        checker.inputs["Color2"].default_value = (*spec.table.pattern_color, 1.0)
+        links.new(coords.outputs["Generated"], checker.inputs["Vector"])
+        links.new(checker.outputs["Color"], bsdf.inputs["Base Color"])
+    else:
+        bsdf.inputs["Base Color"].default_value = (*spec.table.color, 1.0)
+    mesh.materials.append(material)
+    table = bpy.data.objects.new("CNOS table", mesh)
+    table.pass_index = 0
+    scene.collection.objects.link(table)
+    return table
+
+
+def _world(scene, spec: SceneSpec) -> None:
+    world = bpy.data.worlds.new("CNOS scene world")
+    world.use_nodes = True
+    background = next(node for node in world.node_tree.nodes if node.type == "BACKGROUND")
+    background.inputs["Color"].default_value = (*spec.table.background_color, 1.0)
+    scene.world = world
+
+
+def build_scene(spec: SceneSpec) -> BuiltScene:
+    """Import every model (each instance its own object sharing the mesh), add the table and the world."""
+    width, height = spec.render.resolution
+    config = OnboardConfig(samples=spec.render.samples, denoise=spec.render.denoise, seed=spec.seed,
+                           resolution=max(width, height))
+    scene = create_render_scene(config)
+    scene.render.film_transparent = False  # the world and the table are the background here
+    _world(scene, spec)
+    instances, models = [], {}
+    for entry in (*spec.objects, *spec.distractors):
+        base = import_model(entry.model, units=entry.units)
+        _link_only_to(base, scene)
+        if entry.obj_id is not None:
+            models[entry.obj_id] = base
+        placement = PlacementModel(vertices=mesh_vertices(base) * 1000.0, faces=mesh_triangles(base),
+                                   orientation=entry.orientation or spec.placement.orientation)
+        for copy_index in range(entry.instances):
+            obj = base if copy_index == 0 else base.copy()
+            if copy_index:
+                scene.collection.objects.link(obj)
+            obj.pass_index = len(instances) + 1
+            instances.append(Instance(obj=obj, obj_id=entry.obj_id, pass_index=obj.pass_index, placement=placement))
+    return BuiltScene(scene=scene, instances=instances, table=_table(scene, spec), models=models,
+                      K=derived_intrinsics(spec), width=width, height=height)
+
+
+def remove_scene(built: BuiltScene) -> None:
+    """Delete the scene and the objects, meshes, lights and world created for it."""
+    for obj in list(built.scene.collection.all_objects):
+        data = obj.data
+        bpy.data.objects.remove(obj, do_unlink=True)
+        if data is not None and data.users == 0:
+            for kind, collection in ((bpy.types.Mesh, bpy.data.meshes), (bpy.types.Light, bpy.data.lights),
+                                     (bpy.types.Camera, bpy.data.cameras)):
+                if isinstance(data, kind):
+                    collection.remove(data)
+    if built.scene.world is not None:
+        bpy.data.worlds.remove(built.scene.world)
+    bpy.data.scenes.remove(built.scene)

@@ -1,0 +1,79 @@
+"""Writing a rendered scene as a BOP dataset: models/, camera.json, the split's scene folder, targets."""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from . import bop_format, materials
+from .errors import OnboardingError
+from .model_import import mesh_vertices
+from .png import write_png
+from .scene_build import BuiltScene, mesh_triangles
+from .scene_spec import SceneSpec
+
+MIN_TARGET_VISIB = 0.1
+"""test_targets_bop19.json counts the instances at least 10 % visible, as the BOP 19 targets do."""
+INFO_FILE = "render_info.json"
+
+
+class DatasetWriter:
+    """Writes models/, camera.json, the split's scene folder, its JSONs and the targets (BOP layout)."""
+
+    def __init__(self, root: Path, spec: SceneSpec, built: BuiltScene):
+        self.root, self.spec, self.built = root, spec, built
+        self.scene_dir = root / spec.split / f"{spec.scene_id:06d}"
+        self.cameras, self.gts, self.infos, self.targets = {}, {}, {}, []
+
+    def write_models(self) -> None:
+        infos = {}
+        for obj_id, obj in sorted(self.built.models.items()):
+            vertices_mm = mesh_vertices(obj) * 1000.0
+            bop_format.write_ply_mm(self.root / "models" / f"obj_{obj_id:06d}.ply", vertices_mm,
+                                    mesh_triangles(obj), materials.vertex_colors_uint8(obj))
+            infos[str(obj_id)] = bop_format.models_info_entry(vertices_mm)
+        bop_format.write_json_atomic(self.root / "models" / "models_info.json", infos)
+        K = self.built.K
+        bop_format.write_json_atomic(self.root / "camera.json", {
+            "cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": self.spec.render.depth_scale,
+            "fx": float(K[0, 0]), "fy": float(K[1, 1]), "height": self.built.height, "width": self.built.width})
+
+    def add_image(self, im_id: int, image) -> None:
+        name, key = f"{im_id:06d}", str(im_id)
+        write_png(self.scene_dir / "rgb" / f"{name}.png", image.rgb)
+        depth = np.round(image.depth_mm / self.spec.render.depth_scale)
+        write_png(self.scene_dir / "depth" / f"{name}.png", np.clip(depth, 0, 65535).astype(np.uint16))
+        self.cameras[key] = bop_format.scene_camera_entry(self.built.K, image.R_w2c, image.t_w2c,
+                                                          self.spec.render.depth_scale)
+        self.gts[key], self.infos[key] = [], []
+        visible = Counter()
+        for gt_id, (obj_id, (R, t), visib, full) in enumerate(
+                zip(image.obj_ids, image.poses_m2c, image.masks_visib, image.masks_all)):
+            write_png(self.scene_dir / "mask" / f"{name}_{gt_id:06d}.png", full.astype(np.uint8) * 255)
+            write_png(self.scene_dir / "mask_visib" / f"{name}_{gt_id:06d}.png", visib.astype(np.uint8) * 255)
+            self.gts[key].append(bop_format.scene_gt_entry(obj_id, R, t))
+            info = bop_format.gt_info_entry(visib, full, image.depth_mm > 0)
+            self.infos[key].append(info)
+            if info["visib_fract"] >= MIN_TARGET_VISIB:
+                visible[obj_id] += 1
+        self.targets += [{"im_id": im_id, "inst_count": count, "obj_id": obj_id, "scene_id": self.spec.scene_id}
+                         for obj_id, count in sorted(visible.items())]
+
+    def finish(self, render_info: dict) -> None:
+        bop_format.write_json_atomic(self.scene_dir / "scene_camera.json", self.cameras)
+        bop_format.write_json_atomic(self.scene_dir / "scene_gt.json", self.gts)
+        bop_format.write_json_atomic(self.scene_dir / "scene_gt_info.json", self.infos)
+        if self.spec.split == "test":
+            bop_format.write_json_atomic(self.root / "test_targets_bop19.json", self.targets)
+        bop_format.write_json_atomic(self.root / INFO_FILE, render_info)
+
+
+def check_dataset_output(out_dir: Path) -> None:
+    """Refuse to replace a non-empty folder that is not a dataset rendered here (no render_info.json)."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise OnboardingError(f"{out_dir}: exists and is not a folder")
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / INFO_FILE).is_file():
+        raise OnboardingError(f"{out_dir}: exists, is not empty and is not a rendered scene dataset "
+                              f"(no {INFO_FILE}); choose another --out")
