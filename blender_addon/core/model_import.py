@@ -55,10 +55,15 @@ def _new_objects(before: set) -> list:
 
 def _join_meshes(meshes: list, name: str):
     """Bake world transforms into the meshes and join them into one object at the identity."""
-    for obj in meshes:
-        obj.data.transform(obj.matrix_world)
+    bpy.context.view_layer.update()
+    worlds = [obj.matrix_world.copy() for obj in meshes]
+    for obj, world in zip(meshes, worlds):
+        if obj.data.users > 1:
+            obj.data = obj.data.copy()
+        obj.data.transform(world)
         obj.parent = None
-        obj.matrix_world.identity()
+        obj.matrix_basis = Matrix.Identity(4)
+    bpy.context.view_layer.update()
     if len(meshes) > 1:
         with bpy.context.temp_override(active_object=meshes[0], selected_editable_objects=meshes,
                                        object=meshes[0], selected_objects=meshes):

@@ -103,6 +103,7 @@ def _release(model: _Model, scene) -> None:
 
 def _world_mesh_mm(obj, scene) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Evaluated mesh of the object in world coordinates (mm): vertices, triangles, sRGB vertex colours."""
+    scene.view_layers[0].update()
     evaluated = obj.evaluated_get(scene.view_layers[0].depsgraph)
     mesh = evaluated.data
     coords = np.empty(len(mesh.vertices) * 3, np.float64)

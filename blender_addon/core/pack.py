@@ -55,13 +55,15 @@ def check_output(out_dir: Path) -> dict | None:
 
 
 def start_temporary(out_dir: Path, keep_from: dict | None, replaced_ids: set[int]) -> Path:
-    """A hidden sibling folder holding the previous pack (hard links) minus the objects being replaced."""
-    tmp = out_dir.parent / f".{out_dir.name}.partial-{uuid.uuid4().hex[:8]}"
+    """A hidden sibling folder holding the previous pack (hard links) minus the objects being replaced and
+    minus pack.json, which is written last: a reader never accepts an unfinished folder."""
     out_dir.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(out_dir)
+    tmp = out_dir.parent / f".{out_dir.name}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     if keep_from is None:
         tmp.mkdir()
         return tmp
-    skipped = {object_folder(i) for i in replaced_ids} | {model_file(i) for i in replaced_ids}
+    skipped = {object_folder(i) for i in replaced_ids} | {model_file(i) for i in replaced_ids} | {MANIFEST}
 
     def ignore(folder, names):
         relative = Path(folder).relative_to(out_dir)
@@ -69,6 +71,24 @@ def start_temporary(out_dir: Path, keep_from: dict | None, replaced_ids: set[int
 
     shutil.copytree(out_dir, tmp, ignore=ignore, copy_function=_link_or_copy)
     return tmp
+
+
+def remove_stale_temporaries(out_dir: Path) -> None:
+    """Delete temporary siblings left by runs that were killed (their process no longer exists)."""
+    for stale in out_dir.parent.glob(f".{out_dir.name}.partial-*"):
+        pid = stale.name.rsplit("partial-", 1)[1].split("-")[0]
+        if pid.isdigit() and not _process_alive(int(pid)):
+            shutil.rmtree(stale, ignore_errors=True)
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _link_or_copy(source, target):
