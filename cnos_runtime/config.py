@@ -115,6 +115,8 @@ class ClassicalConfig:
     min_segment_fraction: smallest superpixel, as a fraction of the (resized) image area.
     min_area_fraction: regions smaller than this fraction of the image are not proposed.
     max_area_fraction: regions bigger than this fraction of the image are not proposed (background, table).
+    min_fill: regions covering less of their box than this are not proposed (the thin rings of blended
+        colour that Felzenszwalb leaves along strong edges).
     dedupe_iou: a region whose mask IoU with a better one reaches this is dropped.
     """
 
@@ -124,15 +126,16 @@ class ClassicalConfig:
     min_segment_fraction: float = 2e-4
     min_area_fraction: float = 1e-3
     max_area_fraction: float = 0.5
+    min_fill: float = 0.2
     max_proposals: int = 200
     dedupe_iou: float = 0.85
 
 
 @dataclass(frozen=True)
 class SegmenterConfig:
-    """The runtime pipeline after the proposer: proposal filter, crops, descriptors in chunks, matching."""
+    """The runtime pipeline after the proposer: proposal filter, descriptors `proposal_chunk` crops at a time
+    (bounded memory), matching. The crops follow the bank's PreprocessConfig, so none is set here."""
 
     matching: MatchingConfig = MatchingConfig()
     proposal_filter: ProposalFilterConfig = ProposalFilterConfig()
-    preprocess: PreprocessConfig = PreprocessConfig()
     proposal_chunk: int = 64

@@ -39,18 +39,16 @@ class Detections:
 
 
 def check_descriptor_matches_bank(bank, descriptor) -> None:
-    """A bank may only be matched with the descriptor (name, weights, size) that built it."""
-    built_with = bank.metadata.get("descriptor")
-    if built_with != descriptor.name:
-        raise CnosError(f"the bank was built with descriptor {built_with!r}, not {descriptor.name!r}; "
-                        "rebuild it with `cnos bank` or segment with the bank's descriptor")
-    bank_weights = bank.metadata.get("weights_sha256")
-    if bank_weights and descriptor.weights_sha256 and bank_weights != descriptor.weights_sha256:
-        raise CnosError(f"the bank was built with {descriptor.name} weights {bank_weights[:12]}..., "
-                        f"not {descriptor.weights_sha256[:12]}...")
-    if bank.descriptors.shape[-1] != descriptor.dim:
-        raise CnosError(f"the bank holds {bank.descriptors.shape[-1]}-d descriptors, {descriptor.name} "
-                        f"gives {descriptor.dim}-d")
+    """A bank may only be matched with the descriptor (name, weights, input size, dim) that built it."""
+    rebuild = f"rebuild the bank with `cnos bank PACK --descriptor {descriptor.name}` and these weights"
+    if bank.metadata.get("descriptor") != descriptor.name:
+        raise CnosError(f"the bank was built with descriptor {bank.metadata.get('descriptor')!r}, not "
+                        f"{descriptor.name!r}; {rebuild}")
+    for key, value in (("weights_sha256", descriptor.weights_sha256), ("input_size", descriptor.input_size),
+                       ("descriptor_dim", descriptor.dim)):
+        if bank.metadata.get(key) != value:
+            raise CnosError(f"the bank's {key} is {bank.metadata.get(key)!r} but the {descriptor.name} descriptor "
+                            f"has {value!r}; {rebuild}")
 
 
 class Segmenter:
@@ -60,11 +58,12 @@ class Segmenter:
         check_descriptor_matches_bank(bank, descriptor)
         self.bank, self.proposer, self.descriptor, self.config = bank, proposer, descriptor, config
         self.obj_ids = torch.as_tensor(bank.obj_ids, dtype=torch.int64)
+        self.preprocess = bank.preprocess_config
 
     def describe(self, image: np.ndarray, masks: torch.Tensor) -> torch.Tensor:
         """Descriptors [N, C] of the proposal crops, computed `proposal_chunk` masks at a time."""
         chunks = [
-            self.descriptor(crop_proposals(image, chunk.numpy(), self.config.preprocess))
+            self.descriptor(crop_proposals(image, chunk.numpy(), self.preprocess))
             for chunk in masks.split(self.config.proposal_chunk)
         ]
         return torch.cat(chunks) if chunks else torch.zeros((0, self.descriptor.dim))

@@ -37,15 +37,16 @@ class Proposals:
         return len(self.masks)
 
     def select(self, keep: torch.Tensor) -> "Proposals":
+        """The proposals where the bool `keep` [N] is true (no copy of the masks when all are kept)."""
+        if bool(keep.all()):
+            return self
         return Proposals(self.masks[keep], self.boxes[keep], self.scores[keep])
 
     @classmethod
     def from_masks(cls, masks: torch.Tensor, scores: torch.Tensor) -> "Proposals":
         """Proposals from bool masks [N, H, W]; empty masks are dropped, boxes computed from the masks."""
         masks, scores = masks.bool(), scores.float()
-        nonempty = masks.flatten(1).any(dim=1)
-        masks, scores = masks[nonempty], scores[nonempty]
-        return cls(masks, boxes_from_masks(masks), scores)
+        return cls(masks, boxes_from_masks(masks), scores).select(masks.flatten(1).any(dim=1))
 
 
 def boxes_from_masks(masks: torch.Tensor) -> torch.Tensor:

@@ -53,8 +53,9 @@ def adjacent_pairs(labels: np.ndarray) -> set[tuple[int, int]]:
     return {(int(a), int(b)) for a, b in pairs}
 
 
-def group_regions(image: np.ndarray, labels: np.ndarray) -> tuple[list[list[int]], np.ndarray, np.ndarray]:
-    """Hierarchical grouping of superpixels: every region's member labels, pixel count and score in [0, 1]."""
+def group_regions(image: np.ndarray, labels: np.ndarray) -> tuple[list[list[int]], np.ndarray, np.ndarray, np.ndarray]:
+    """Hierarchical grouping of superpixels: every region's member labels, pixel count, fill of its box and
+    score in [0, 1]."""
     count = int(labels.max()) + 1
     image_area = float(labels.size)
     rows, cols = np.indices(labels.shape)
@@ -109,7 +110,8 @@ def group_regions(image: np.ndarray, labels: np.ndarray) -> tuple[list[list[int]
             neighbours[other] -= {a, b}
             neighbours[other].add(new)
             heapq.heappush(heap, (-similarity(other, new), other, new))
-    return members, np.asarray(sizes), 1.0 - np.asarray(absorbed_at)
+    box_areas = np.array([(y1 - y0 + 1) * (x1 - x0 + 1) for y0, x0, y1, x1 in boxes], dtype=np.float64)
+    return members, np.asarray(sizes), np.asarray(sizes) / box_areas, 1.0 - np.asarray(absorbed_at)
 
 
 def _sorted_by_label(values: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -155,9 +157,10 @@ class ClassicalProposer:
         grid_masks, lookups, label_maps, scores = [], [], [], []
         for scale in config.scales:
             labels = felzenszwalb(small, scale=scale, sigma=config.sigma, min_size=min_size)
-            members, sizes, region_scores = group_regions(small, labels)
+            members, sizes, fills, region_scores = group_regions(small, labels)
             fraction = sizes / area
-            candidates = np.flatnonzero((fraction >= config.min_area_fraction) & (fraction <= config.max_area_fraction))
+            candidates = np.flatnonzero((fraction >= config.min_area_fraction) & (fraction <= config.max_area_fraction)
+                                        & (fills >= config.min_fill))
             candidates = candidates[np.argsort(-region_scores[candidates], kind="stable")][: config.max_proposals]
             lookup = np.zeros((len(candidates), int(labels.max()) + 1), dtype=bool)
             for row, region in enumerate(candidates):

@@ -1,0 +1,123 @@
+"""Segmenter end to end on a synthetic scene: classical proposals, real EfficientNet-Lite0 bank, matching."""
+
+import numpy as np
+import pytest
+import torch
+
+from cnos_runtime.bank import Bank, build_bank
+from cnos_runtime.config import MatchingConfig, SegmenterConfig
+from cnos_runtime.descriptors import RANDOM_WEIGHTS, build_descriptor
+from cnos_runtime.errors import CnosError
+from cnos_runtime.pack import load_pack
+from cnos_runtime.proposals import Proposals, build_proposer
+from cnos_runtime.segmenter import STAGES, Segmenter
+from synthetic_pack import COLOURS, write_pack
+
+OBJ_IDS = (3, 5, 7)  # red, green, blue rectangles (synthetic_pack.COLOURS)
+
+
+@pytest.fixture(scope="module")
+def lite0():
+    return build_descriptor("efficientnet_lite0")
+
+
+@pytest.fixture(scope="module")
+def bank(tmp_path_factory, lite0):
+    return build_bank(load_pack(write_pack(tmp_path_factory.mktemp("pack") / "pack", obj_ids=OBJ_IDS)), lite0,
+                      progress=False)
+
+
+def scene():
+    """A noisy grey table with a red and a blue rectangle; returns the image and {obj_id: true mask}."""
+    rng = np.random.default_rng(0)
+    image = np.clip(np.full((180, 240, 3), 120.0) + rng.normal(0, 5, (180, 240, 3)), 0, 255).astype(np.uint8)
+    truth = {}
+    for obj_id, colour, (rows, cols) in [(3, COLOURS[0], (slice(30, 90), slice(20, 110))),
+                                         (7, COLOURS[2], (slice(100, 160), slice(140, 220)))]:
+        image[rows, cols] = colour
+        truth[obj_id] = np.zeros(image.shape[:2], bool)
+        truth[obj_id][rows, cols] = True
+    return image, truth
+
+
+def iou(mask: torch.Tensor, truth: np.ndarray) -> float:
+    truth = torch.from_numpy(truth)
+    return float((mask & truth).sum() / (mask | truth).sum())
+
+
+@pytest.fixture(scope="module")
+def scene_proposals():
+    return build_proposer("classical")(scene()[0])
+
+
+class FixedProposer:
+    """Returns the same proposals for any image (isolates the stages after the proposer)."""
+
+    def __init__(self, proposals):
+        self.proposals = proposals
+
+    def __call__(self, image):
+        return self.proposals
+
+
+def test_both_objects_are_found_with_the_right_ids(bank, lite0, scene_proposals):
+    image, truth = scene()
+    detections = Segmenter(bank, proposer=FixedProposer(scene_proposals), descriptor=lite0).segment(image)
+    assert detections.masks.shape[1:] == image.shape[:2]
+    assert detections.scores.tolist() == sorted(detections.scores.tolist(), reverse=True)
+    for obj_id, mask in truth.items():
+        on_object = [index for index, found in enumerate(detections.masks) if iou(found, mask) >= 0.5]
+        assert on_object, f"no detection on obj {obj_id}"
+        assert int(detections.obj_ids[on_object[0]]) == obj_id  # the best detection there has the right id
+        assert iou(detections.masks[on_object[0]], mask) >= 0.9
+    assert 5 not in detections.obj_ids.tolist() or detections.scores[detections.obj_ids == 5].max() < min(
+        detections.scores[detections.obj_ids == obj_id].max() for obj_id in truth)  # green is absent
+    assert set(detections.timings) == set(STAGES) and all(t >= 0 for t in detections.timings.values())
+    assert detections.seconds == pytest.approx(sum(detections.timings.values()))
+
+
+def test_proposal_chunking_does_not_change_the_result(bank, lite0, scene_proposals):
+    image, _ = scene()
+    one = Segmenter(bank, FixedProposer(scene_proposals), lite0, SegmenterConfig(proposal_chunk=1)).segment(image)
+    many = Segmenter(bank, FixedProposer(scene_proposals), lite0).segment(image)
+    assert torch.equal(one.obj_ids, many.obj_ids) and torch.equal(one.masks, many.masks)
+    assert torch.allclose(one.scores, many.scores, atol=1e-5)
+
+
+def test_matching_config_is_applied(bank, lite0, scene_proposals):
+    image, _ = scene()
+    config = SegmenterConfig(matching=MatchingConfig(threshold=0.0, max_detections=1))
+    detections = Segmenter(bank, FixedProposer(scene_proposals), lite0, config).segment(image)
+    assert len(detections) == 1
+
+
+def test_zero_proposals_give_an_empty_result(bank, lite0):
+    blank = np.full((60, 80, 3), 90, np.uint8)
+    detections = Segmenter(bank, build_proposer("classical"), lite0).segment(blank)
+    assert len(detections) == 0 and detections.masks.shape == (0, 60, 80)
+    assert len(detections.obj_ids) == len(detections.scores) == len(detections.boxes) == 0
+
+
+def test_proposals_all_filtered_out_give_an_empty_result(bank, lite0):
+    masks = torch.zeros(2, 60, 80, dtype=torch.bool)
+    masks[:, 0:2, 0:2] = True  # far below the reference size filter
+    segmenter = Segmenter(bank, FixedProposer(Proposals.from_masks(masks, torch.ones(2))), lite0)
+    assert len(segmenter.segment(np.zeros((60, 80, 3), np.uint8))) == 0
+
+
+def test_a_bank_from_another_descriptor_is_refused(bank):
+    vits14 = build_descriptor("dinov2_vits14", weights=RANDOM_WEIGHTS)
+    with pytest.raises(CnosError, match="built with descriptor 'efficientnet_lite0', not 'dinov2_vits14'"):
+        Segmenter(bank, build_proposer("classical"), vits14)
+
+
+def test_a_bank_from_other_weights_is_refused(bank, lite0):
+    other = Bank(bank.descriptors, bank.obj_ids, {**bank.metadata, "weights_sha256": "f" * 64})
+    with pytest.raises(CnosError, match="weights_sha256"):
+        Segmenter(other, build_proposer("classical"), lite0)
+
+
+def test_a_non_image_is_refused(bank, lite0):
+    segmenter = Segmenter(bank, build_proposer("classical"), lite0)
+    with pytest.raises(CnosError, match="uint8 HxWx3"):
+        segmenter.segment(np.zeros((60, 80), np.float32))
