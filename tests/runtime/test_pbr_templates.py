@@ -7,6 +7,7 @@ import shutil
 import cv2
 import numpy as np
 import pytest
+from synthetic_bop import DEPTH_SCALE, K, box_corners, colour_of_image, project_hull, write_train_pbr
 
 from cnos_runtime import bop_io
 from cnos_runtime.commands import pbr_templates as command
@@ -14,105 +15,6 @@ from cnos_runtime.errors import CnosError
 from cnos_runtime.icosphere import icosphere_directions
 from cnos_runtime.pack import load_pack
 from cnos_runtime.pbr_templates import PbrTemplateConfig, write_pbr_pack
-
-W, H = 96, 72
-K = np.array([[150.0, 0, 47.5], [0, 150.0, 35.5], [0, 0, 1]])
-DEPTH_SCALE = 0.1
-BOXES = {1: ((-30, -20, -10), (30, 20, 10)), 2: ((-15, -15, 0), (15, 15, 80))}  # mm; object 2 is off-centre
-
-
-def box_corners(obj_id):
-    low, high = BOXES[obj_id]
-    return np.array([[x, y, z] for x in (low[0], high[0]) for y in (low[1], high[1]) for z in (low[2], high[2])],
-                    float)
-
-
-def write_box_ply(path, corners):
-    faces = [(0, 1, 3), (0, 3, 2), (4, 6, 7), (4, 7, 5), (0, 4, 5), (0, 5, 1), (2, 3, 7), (2, 7, 6),
-             (0, 2, 6), (0, 6, 4), (1, 5, 7), (1, 7, 3)]
-    lines = ["ply", "format ascii 1.0", "element vertex 8", "property float x", "property float y",
-             "property float z", "element face 12", "property list uchar int vertex_indices", "end_header"]
-    lines += [" ".join(f"{v:.1f}" for v in corner) for corner in corners]
-    lines += [f"3 {a} {b} {c}" for a, b, c in faces]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines) + "\n")
-
-
-def pose_looking_from(direction, centre, distance=450.0):
-    """Model-to-camera R, t of a camera at centre + distance * direction looking at the centre (OpenCV axes)."""
-    forward = -direction / np.linalg.norm(direction)
-    up = np.array([0.0, 0.0, 1.0]) if abs(forward[2]) < 0.99 else np.array([0.0, 1.0, 0.0])
-    right = np.cross(forward, up)
-    right /= np.linalg.norm(right)
-    R = np.stack([right, np.cross(forward, right), forward])
-    camera = centre + distance * direction / np.linalg.norm(direction)
-    return R, -R @ camera
-
-
-def project_hull(corners, R, t, K_, shape):
-    uv = (K_ @ (corners @ R.T + t).T).T
-    uv = uv[:, :2] / uv[:, 2:]
-    mask = np.zeros(shape, np.uint8)
-    hull = cv2.convexHull(np.round(uv * 16).astype(np.int32))
-    cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
-    return mask.astype(bool)
-
-
-def colour_of(im_id):
-    return np.array([20 + (37 * im_id) % 230, 60 + (11 * im_id) % 190, 250 - (23 * im_id) % 200], np.uint8)
-
-
-def write_train_pbr(root, rng):
-    """Per object: one instance seen from near each of the 12 level-1 icosphere directions (visib 1), plus a
-    half-occluded decoy (visib 0.5) seen from exactly that direction. One instance per image."""
-    bop_io.save_json_atomic(root / "models" / "models_info.json", {
-        obj_id: {"diameter": float(np.linalg.norm(np.subtract(*BOXES[obj_id]))),
-                 **{f"min_{a}": BOXES[obj_id][0][i] for i, a in enumerate("xyz")},
-                 **{f"size_{a}": BOXES[obj_id][1][i] - BOXES[obj_id][0][i] for i, a in enumerate("xyz")}}
-        for obj_id in BOXES})
-    layout = bop_io.DatasetLayout(root, "train_pbr")
-    expected = {}
-    scene_camera, scene_gt, scene_gt_info = {}, {}, {}
-    im_id = 0
-    for obj_id in BOXES:
-        write_box_ply(layout.model_path(obj_id), box_corners(obj_id))
-        centre = (np.array(BOXES[obj_id][0]) + BOXES[obj_id][1]) / 2
-        for view, direction in enumerate(icosphere_directions(1)):
-            jitter = rng.normal(size=3)
-            near = direction + 0.05 * (jitter - jitter @ direction * direction)  # a few degrees off
-            for seen_from, visib in ((near, 1.0), (direction, 0.5)):
-                R, t = pose_looking_from(seen_from, centre)
-                amodal = project_hull(box_corners(obj_id), R, t, K, (H, W))
-                visible = amodal.copy()
-                if visib < 1:
-                    cols = np.nonzero(amodal.any(0))[0]
-                    visible[:, : (cols.min() + cols.max()) // 2] = False
-                rgb = np.full((H, W, 3), 128, np.uint8)
-                rgb[amodal] = colour_of(im_id)
-                depth = np.where(amodal, t[2] / DEPTH_SCALE, 0).astype(np.uint16)
-                write_image(layout.scene_dir(0) / "rgb" / f"{im_id:06d}.png", rgb)
-                write_image(layout.depth_path(0, im_id), depth)
-                write_image(layout.mask_path(0, im_id, 0), amodal.astype(np.uint8) * 255)
-                write_image(layout.mask_visib_path(0, im_id, 0), visible.astype(np.uint8) * 255)
-                scene_camera[im_id] = {"cam_K": K.ravel(), "depth_scale": DEPTH_SCALE}
-                scene_gt[im_id] = [{"obj_id": obj_id, "cam_R_m2c": R.ravel(), "cam_t_m2c": t}]
-                scene_gt_info[im_id] = [{"bbox_obj": [0, 0, 1, 1], "bbox_visib": [0, 0, 1, 1],
-                                         "px_count_all": int(amodal.sum()), "px_count_visib": int(visible.sum()),
-                                         "visib_fract": float(visible.sum() / amodal.sum())}]
-                if visib == 1.0:
-                    cosine = near @ direction / np.linalg.norm(near)
-                    expected[obj_id, view] = im_id, np.degrees(np.arccos(cosine))
-                im_id += 1
-    bop_io.save_json_atomic(layout.scene_camera_path(0), scene_camera)
-    bop_io.save_json_atomic(layout.scene_gt_path(0), scene_gt)
-    bop_io.save_json_atomic(layout.scene_gt_info_path(0), scene_gt_info)
-    return expected
-
-
-def write_image(path, image):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    assert cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR) if image.ndim == 3 else image)
-
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
@@ -143,7 +45,7 @@ def test_pack_is_valid_and_picks_the_nearest_fully_visible_instance(dataset, tmp
             # Away from the edge (where upscaling blends in the grey background) it is the instance's colour.
             inner = cv2.erode(mask.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
             assert inner.sum() > 100
-            assert np.abs(rgb[inner].astype(int) - colour_of(im_id)).max() <= 2
+            assert np.abs(rgb[inner].astype(int) - colour_of_image(im_id)).max() <= 2
         assert (out / "models" / f"obj_{obj.obj_id:06d}.ply").is_file()
 
 
