@@ -5,10 +5,12 @@ script is how they were made (CC0, like the rest of scenes/assets/).
 
 Appearances cover the three kinds of BOP models:
 - textured PLY (per-vertex ``texture_u``/``texture_v`` + ``comment TextureFile``, like HOPE/YCB-V):
-  ``soup_can``, ``cereal_box``;
-- vertex-coloured PLY (``red green blue``, like LINEMOD): ``mug``, ``ring``, ``bottle``, ``toy_block``
-  (distractor), ``beach_ball`` (distractor);
-- uniform grey, no colour at all (like T-LESS): ``bracket``, ``plug``.
+  ``soup_can``, ``cereal_box``, ``book``;
+- vertex-coloured PLY (``red green blue``, like LINEMOD): ``mug``, ``ring``, ``bottle``, ``tape_roll``,
+  ``toy_block``, ``beach_ball``;
+- uniform grey, no colour at all (like T-LESS): ``bracket``, ``plug``, ``hex_nut``.
+scenes/tabletop.toml targets soup_can, cereal_box, mug, ring, bracket and bottle; scenes/heldout.toml targets
+book, tape_roll, plug and hex_nut, so benchmarks can measure objects the tests never used.
 """
 
 from __future__ import annotations
@@ -112,11 +114,15 @@ def soup_can():
     return verts, faces, uv
 
 
-def box_texture() -> Image.Image:
-    """A 4x2 atlas of 64 px tiles, one printed design per face."""
+CEREAL_DESIGNS = [((30, 60, 170), (250, 150, 30)), ((250, 200, 40), (200, 30, 30)), ((40, 140, 60), (250, 250, 250)),
+                  ((120, 40, 140), (250, 210, 90)), ((230, 230, 230), (30, 60, 170)), ((30, 30, 30), (250, 250, 250))]
+BOOK_DESIGNS = [((20, 70, 50), (220, 180, 60)), ((240, 235, 215), (150, 140, 120)), ((20, 70, 50), (230, 230, 220)),
+                ((240, 235, 215), (160, 150, 130)), ((20, 70, 50), (220, 180, 60)), ((240, 235, 215), (150, 140, 120))]
+
+
+def atlas_texture(designs) -> Image.Image:
+    """A 4x2 atlas of 64 px tiles, one printed design (background, ink) per box face."""
     img = Image.new("RGB", (TEXTURE_SIZE, TEXTURE_SIZE), (255, 255, 255))
-    designs = [((30, 60, 170), (250, 150, 30)), ((250, 200, 40), (200, 30, 30)), ((40, 140, 60), (250, 250, 250)),
-               ((120, 40, 140), (250, 210, 90)), ((230, 230, 230), (30, 60, 170)), ((30, 30, 30), (250, 250, 250))]
     for i, (bg, fg) in enumerate(designs):
         tile = Image.new("RGB", (64, 64), bg)
         draw = ImageDraw.Draw(tile)
@@ -133,9 +139,9 @@ def box_texture() -> Image.Image:
     return img
 
 
-def cereal_box():
-    """A printed box 120 x 45 x 180 mm (x, y, z), each face its own atlas tile."""
-    half = np.array([60.0, 22.5, 90.0])
+def printed_box(size_mm):
+    """A box of size (x, y, z) mm resting on z = 0, each face its own atlas tile."""
+    half = np.asarray(size_mm, float) / 2
     corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float)  # CCW in the face's (a, b) axes
     faces_spec = [(0, 1), (0, -1), (1, 1), (1, -1), (2, 1), (2, -1)]  # (axis, sign)
     verts, faces, uv = [], [], []
@@ -168,6 +174,14 @@ def band_colors(z, bands) -> np.ndarray:
     for z_max, rgb in reversed(bands):
         colors[z <= z_max + 1e-6] = rgb
     return colors
+
+
+def tape_roll():
+    """A roll of packing tape, 120 mm across and 48 mm high, on a cardboard core."""
+    mesh = revolve([(36, 0), (42, 0), (60, 0), (60, 48), (42, 48), (36, 48), (36, 0)])
+    radius = np.linalg.norm(mesh.vertices[:, :2], axis=1)
+    colors = np.where((radius < 42.5)[:, None], [[150, 110, 70]], [[220, 175, 90]]).astype(np.uint8)
+    return mesh.vertices, mesh.faces, colors
 
 
 def mug():
@@ -255,18 +269,25 @@ def plug():
     return mesh.vertices, mesh.faces
 
 
+def hex_nut():
+    """Uniform grey hexagonal nut (T-LESS-like), 90 mm across the corners, 30 mm thick, 28 mm bore."""
+    mesh = trimesh.creation.revolve(np.array([(14, 0), (45, 0), (45, 30), (14, 30), (14, 0)], float), sections=6)
+    return mesh.vertices, mesh.faces
+
+
 def main() -> None:
     can_texture().save(HERE / "soup_can.png", optimize=True)
-    box_texture().save(HERE / "cereal_box.png", optimize=True)
     v, f, uv = soup_can()
     write_ply(HERE / "soup_can.ply", v, f, uv=uv, texture="soup_can.png")
-    v, f, uv = cereal_box()
-    write_ply(HERE / "cereal_box.ply", v, f, uv=uv, texture="cereal_box.png")
-    for name, make in [("mug", mug), ("ring", ring), ("bottle", bottle), ("toy_block", toy_block),
-                       ("beach_ball", beach_ball)]:
+    for name, size, designs in [("cereal_box", (120, 45, 180), CEREAL_DESIGNS), ("book", (150, 105, 28), BOOK_DESIGNS)]:
+        atlas_texture(designs).save(HERE / f"{name}.png", optimize=True)
+        v, f, uv = printed_box(size)
+        write_ply(HERE / f"{name}.ply", v, f, uv=uv, texture=f"{name}.png")
+    for name, make in [("mug", mug), ("ring", ring), ("bottle", bottle), ("tape_roll", tape_roll),
+                       ("toy_block", toy_block), ("beach_ball", beach_ball)]:
         v, f, c = make()
         write_ply(HERE / f"{name}.ply", v, f, colors=c)
-    for name, make in [("bracket", bracket), ("plug", plug)]:
+    for name, make in [("bracket", bracket), ("plug", plug), ("hex_nut", hex_nut)]:
         v, f = make()
         write_ply(HERE / f"{name}.ply", v, f)
     total = sum(p.stat().st_size for p in HERE.iterdir() if p.suffix in (".ply", ".png"))

@@ -25,10 +25,10 @@ def spec_file(tmp_path, body: str) -> Path:
 GOOD_OBJECT = f'[[objects]]\nobj_id = 1\nmodel = "{ASSETS / "mug.ply"}"\n'
 
 
-@pytest.mark.parametrize("name", ["tabletop.toml", "onboarding_pbr.toml"])
+@pytest.mark.parametrize("name", ["tabletop.toml", "onboarding_pbr.toml", "heldout.toml"])
 def test_shipped_specs_load(name):
     spec = load_scene_spec(SCENES / name)
-    assert len(spec.objects) >= 6 and all(obj.model.is_file() for obj in spec.objects)
+    assert len(spec.objects) >= 4 and all(obj.model.is_file() for obj in (*spec.objects, *spec.distractors))
     assert len({obj.obj_id for obj in spec.objects}) == len(spec.objects)
 
 
