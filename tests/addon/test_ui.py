@@ -156,6 +156,19 @@ def test_render_operator_writes_a_pack_of_the_selected_object(addon, cone, tmp_p
     assert not STATUS.running
 
 
+def test_preview_cameras_are_the_template_cameras(addon, cone, tmp_path):
+    _tiny(addon, tmp_path / "pack", obj_ids="1")
+    assert bpy.ops.cnos.render_templates() == {"FINISHED"}
+    assert bpy.ops.cnos.preview_cameras() == {"FINISHED"}
+    cameras, _ = _preview_cameras()
+    scene_camera = json.loads((tmp_path / "pack" / "templates" / "000001" / "scene_camera.json").read_text())
+    for view_id, camera in enumerate(cameras):
+        R_w2c = np.array(scene_camera[str(view_id)]["cam_R_w2c"]).reshape(3, 3)
+        t_w2c = np.array(scene_camera[str(view_id)]["cam_t_w2c"])
+        centre_m = -R_w2c.T @ t_w2c / 1000.0
+        np.testing.assert_allclose(np.array(camera.matrix_world.translation), centre_m, atol=1e-5)
+
+
 def test_render_operator_reports_bad_input_and_writes_nothing(addon, tmp_path):
     out_dir = tmp_path / "pack"
     _tiny(addon, out_dir)
