@@ -47,9 +47,7 @@ class CNOS_OT_render_templates(bpy.types.Operator):
 
     def modal(self, context, event):
         if event.type == "ESC":
-            self._stop_timer(context)
-            self._job.cancel()
-            self._display.end()
+            self.cancel(context)
             self.report({"WARNING"}, f"Template render cancelled; {self._job.out_dir} left as it was")
             return {"CANCELLED"}
         if event.type != "TIMER" or event.timer is not self._timer:
@@ -64,6 +62,12 @@ class CNOS_OT_render_templates(bpy.types.Operator):
             return {"RUNNING_MODAL"}
         self._stop_timer(context)
         return self._finish()
+
+    def cancel(self, context):
+        """Esc, or Blender ending the modal loop (loading a file, closing the window): nothing is left half-written."""
+        self._stop_timer(context)
+        self._job.cancel()
+        self._display.end()
 
     def _start(self, context) -> bool:
         try:
@@ -89,8 +93,9 @@ class CNOS_OT_render_templates(bpy.types.Operator):
         return {"CANCELLED"}
 
     def _stop_timer(self, context) -> None:
-        context.window_manager.event_timer_remove(self._timer)
-        self._timer = None
+        if self._timer is not None:
+            context.window_manager.event_timer_remove(self._timer)
+            self._timer = None
 
 
 class CNOS_OT_preview_cameras(bpy.types.Operator):
