@@ -193,3 +193,18 @@ def test_efficientnet_lite0_wrong_checkpoint(tmp_path):
     torch.save({"_conv_stem.weight": torch.zeros(1)}, tmp_path / "bad.pth")
     with pytest.raises(CnosError, match=r"bad\.pth: checkpoint does not fit efficientnet_lite0"):
         build_descriptor("efficientnet_lite0", weights=tmp_path / "bad.pth")
+
+
+def test_batches_are_chunked_under_inference_mode():
+    descriptor = build_descriptor("efficientnet_lite0", chunk_size=2)
+    seen = []
+    original = descriptor.features
+
+    def recording(batch):
+        seen.append((len(batch), torch.is_inference_mode_enabled()))
+        return original(batch)
+
+    descriptor.features = recording
+    features = descriptor(random_crops(5))
+    assert seen == [(2, True), (2, True), (1, True)]
+    assert torch.is_inference(features) and not features.requires_grad

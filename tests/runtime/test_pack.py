@@ -137,3 +137,41 @@ def test_content_hash_changes_with_any_view(pack_dir):
     mask_path = pack_dir / "templates" / "000007" / "mask" / "000002.png"
     mask_path.write_bytes(mask_path.read_bytes() + b"\0")
     assert load_pack(pack_dir).content_sha256() != before
+
+
+@pytest.mark.blender
+@pytest.mark.slow
+def test_reads_a_pack_written_by_the_addon(tmp_path):
+    """The contract end to end: the add-on writes a tiny pack; the model projected with the poses and K that
+    load_pack returns lands on the rendered masks, and the pack builds a bank."""
+    pytest.importorskip("bpy")
+    trimesh = pytest.importorskip("trimesh")
+    from blender_addon.core.config import OnboardConfig
+    from blender_addon.core.onboard import onboard
+    from cnos_runtime.bank import build_bank
+    from cnos_runtime.descriptors import build_descriptor
+    from conftest import REPO_ROOT
+
+    config = OnboardConfig(views=12, samples=2, resolution=48, depth=False, denoise=False)
+    out = onboard([REPO_ROOT / "scenes" / "assets" / "mug.ply"], tmp_path / "pack", config, obj_ids=[4])
+    pack = load_pack(out)
+    (obj,) = pack.objects
+    assert obj.obj_id == 4 and len(obj.views) == 12
+    vertices = np.asarray(trimesh.load(obj.model_path, process=False).vertices)  # mm
+    masks = obj.load_masks()
+    for pose, K, mask in zip(obj.poses, obj.K, masks):
+        camera = vertices @ pose[:3, :3].T + pose[:3, 3]
+        assert camera[:, 2].min() > 0
+        uv = camera @ K.T
+        u, v = uv[:, 0] / uv[:, 2], uv[:, 1] / uv[:, 2]
+        ys, xs = np.nonzero(mask)
+        # The projected model spans the mask's box (OpenCV: pixel centres at integers; 1.5 px for the edges) ...
+        box = np.array([xs.min() - 0.5, ys.min() - 0.5, xs.max() + 0.5, ys.max() + 0.5])
+        np.testing.assert_allclose([u.min(), v.min(), u.max(), v.max()], box, atol=1.5)
+        # ... and its vertices fall on the mask (grown by a pixel: silhouette vertices sit on its edge).
+        cols = np.clip(np.round(u).astype(int), 0, mask.shape[1] - 1)
+        rows = np.clip(np.round(v).astype(int), 0, mask.shape[0] - 1)
+        grown = mask | np.roll(mask, 1, 0) | np.roll(mask, -1, 0) | np.roll(mask, 1, 1) | np.roll(mask, -1, 1)
+        assert grown[rows, cols].mean() > 0.99
+    bank = build_bank(pack, build_descriptor("efficientnet_lite0"), progress=False)
+    assert bank.descriptors.shape == (1, 12, 1280) and bank.obj_ids == [4]
