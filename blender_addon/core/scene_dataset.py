@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +18,21 @@ from .scene_spec import SceneSpec
 MIN_TARGET_VISIB = 0.1
 """test_targets_bop19.json counts the instances at least 10 % visible, as the BOP 19 targets do."""
 INFO_FILE = "render_info.json"
+
+
+@dataclass
+class ImageRender:
+    """Everything one image contributes to the dataset (masks and poses per target instance, in order)."""
+
+    rgb: np.ndarray
+    depth_mm: np.ndarray
+    object_index: np.ndarray
+    R_w2c: np.ndarray
+    t_w2c: np.ndarray  # mm
+    obj_ids: list[int]
+    poses_m2c: list[tuple[np.ndarray, np.ndarray]]  # (R, t mm)
+    masks_visib: list[np.ndarray]
+    masks_all: list[np.ndarray]
 
 
 class DatasetWriter:
@@ -40,7 +56,7 @@ class DatasetWriter:
             "cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": self.spec.render.depth_scale,
             "fx": float(K[0, 0]), "fy": float(K[1, 1]), "height": self.built.height, "width": self.built.width})
 
-    def add_image(self, im_id: int, image) -> None:
+    def add_image(self, im_id: int, image: ImageRender) -> None:
         name, key = f"{im_id:06d}", str(im_id)
         write_png(self.scene_dir / "rgb" / f"{name}.png", image.rgb)
         depth = np.round(image.depth_mm / self.spec.render.depth_scale)

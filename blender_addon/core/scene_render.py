@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from collections.abc import Generator, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
 from pathlib import Path
 
 import bpy
@@ -24,27 +23,12 @@ from .onboard import Progress
 from .placement import Pose, place_on_table, sample_camera, sample_lights
 from .render import render_view
 from .scene_build import BuiltScene, Instance, build_scene, remove_scene
-from .scene_dataset import DatasetWriter, check_dataset_output
+from .scene_dataset import DatasetWriter, ImageRender, check_dataset_output
 from .scene_spec import SceneSpec
 from .viewpoints import look_at
 
 MISS_DEPTH_MM = 1e7
 """Cycles writes a depth of ~1e10 m where a ray hits nothing (the world); such pixels get depth 0 (invalid)."""
-
-
-@dataclass
-class ImageRender:
-    """Everything one image contributes to the dataset (masks and poses per target instance, in order)."""
-
-    rgb: np.ndarray
-    depth_mm: np.ndarray
-    object_index: np.ndarray
-    R_w2c: np.ndarray
-    t_w2c: np.ndarray  # mm
-    obj_ids: list[int]
-    poses_m2c: list[tuple[np.ndarray, np.ndarray]]  # (R, t mm)
-    masks_visib: list[np.ndarray]
-    masks_all: list[np.ndarray]
 
 
 class SceneSampler:
