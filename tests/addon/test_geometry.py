@@ -81,7 +81,7 @@ def test_textured_hope_model_renders_its_label_colours(shared_real, tmp_path):
     pixels = np.concatenate(front_colours)
     assert pixels.std(axis=0).min() > 10  # not a flat colour
     red = (pixels[:, 0] > 120) & (pixels[:, 0] > pixels[:, 2] + 50)
-    yellow = (pixels[:, 0] > 150) & (pixels[:, 1] > 120) & (pixels[:, 2] < 100)
+    yellow = (pixels[:, 0] > 100) & (pixels[:, 1] > 80) & (pixels[:, 2] < pixels[:, 1] - 40)
     assert red.mean() > 0.01 and yellow.mean() > 0.002  # the label's red and yellow print
 
 

@@ -1,0 +1,144 @@
+"""Template pack writing: manifest and files agree, determinism, per-object replacement, cancel and kill."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import bpy
+import numpy as np
+import pytest
+import trimesh
+
+from blender_addon.core.config import OnboardConfig
+from blender_addon.core.errors import OnboardingError
+from blender_addon.core.onboard import onboard, onboard_steps
+
+from pack_checks import load_view
+
+REPO = Path(__file__).resolve().parents[2]
+TINY = OnboardConfig(views=12, samples=1, resolution=48)
+
+
+def make_models(folder: Path) -> list[Path]:
+    box = folder / "box.stl"
+    trimesh.creation.box((0.05, 0.03, 0.02)).export(box)
+    cone = folder / "cone.ply"
+    trimesh.creation.cone(20.0, 60.0).export(cone)
+    return [box, cone]
+
+
+def snapshot(pack: Path) -> dict[str, bytes]:
+    return {p.relative_to(pack).as_posix(): p.read_bytes() for p in sorted(pack.rglob("*")) if p.is_file()}
+
+
+def leftovers(pack: Path) -> list[Path]:
+    return [p for p in pack.parent.iterdir() if p.name.startswith(f".{pack.name}.")]
+
+
+@pytest.fixture
+def models(tmp_path):
+    return make_models(tmp_path)
+
+
+def test_manifest_and_files_agree(models, tmp_path):
+    pack = onboard(models, tmp_path / "pack", TINY, obj_ids=[3, 8])
+    manifest = json.loads((pack / "pack.json").read_text())
+    assert manifest["format"] == "cnos-template-pack" and manifest["version"] == 1
+    assert manifest["viewpoints"] == {"source": "icosphere", "subdivisions": 1, "count": 12}
+    assert [entry["obj_id"] for entry in manifest["objects"]] == [3, 8]
+    models_info = json.loads((pack / "models" / "models_info.json").read_text())
+    assert sorted(models_info) == ["3", "8"]
+    for entry, source in zip(manifest["objects"], models):
+        folder = pack / "templates" / f"{entry['obj_id']:06d}"
+        for kind, suffix in (("rgb", "png"), ("mask", "png"), ("depth", "exr")):
+            assert sorted(p.name for p in (folder / kind).iterdir()) == [f"{i:06d}.{suffix}" for i in range(12)]
+        for name in ("scene_camera.json", "scene_gt.json", "scene_gt_info.json"):
+            assert sorted(json.loads((folder / name).read_text()), key=int) == [str(i) for i in range(12)]
+        assert (folder / "contact_sheet.png").is_file()
+        model = trimesh.load(pack / entry["model"], process=False)
+        assert entry["diameter_mm"] == pytest.approx(models_info[str(entry["obj_id"])]["diameter"])
+        extents = model.vertices.max(axis=0) - model.vertices.min(axis=0)
+        assert np.linalg.norm(extents) >= entry["diameter_mm"] - 1e-6  # bbox diagonal bounds the diameter
+        info = json.loads((folder / "scene_gt_info.json").read_text())["0"][0]
+        view = load_view(folder, 0)
+        assert info["px_count_visib"] == view["mask"].sum()
+        assert entry["name"] == source.stem
+    box_mm = trimesh.load(pack / "models" / "obj_000003.ply", process=False)
+    np.testing.assert_allclose(np.sort(box_mm.extents), [20.0, 30.0, 50.0], atol=1e-3)  # metres -> mm
+
+
+def test_a_pack_written_twice_is_identical(models, tmp_path):
+    first = snapshot(onboard(models[:1], tmp_path / "a", TINY))
+    second = snapshot(onboard(models[:1], tmp_path / "b", TINY))
+    assert first.keys() == second.keys()
+    assert [name for name in first if first[name] != second[name]] == []
+
+
+def test_re_onboarding_replaces_only_that_object(models, tmp_path):
+    pack = onboard(models, tmp_path / "pack", TINY, obj_ids=[1, 2])
+    before = snapshot(pack)
+    onboard([models[0]], pack, TINY, obj_ids=[2])  # the box replaces the cone as object 2
+    after = snapshot(pack)
+    first = ("templates/000001/", "models/obj_000001.ply")
+    assert {k: v for k, v in after.items() if k.startswith(first)} == \
+        {k: v for k, v in before.items() if k.startswith(first)}
+    assert after["models/obj_000002.ply"] != before["models/obj_000002.ply"]
+    manifest = json.loads(after["pack.json"])
+    assert [(e["obj_id"], e["name"]) for e in manifest["objects"]] == [(1, "box"), (2, "box")]
+    assert leftovers(pack) == []
+
+
+def test_new_ids_follow_the_pack_and_a_different_view_count_is_refused(models, tmp_path):
+    pack = onboard(models[:1], tmp_path / "pack", TINY)
+    onboard(models[1:], pack, TINY)
+    assert [e["obj_id"] for e in json.loads((pack / "pack.json").read_text())["objects"]] == [1, 2]
+    with pytest.raises(OnboardingError, match="viewpoints"):
+        onboard(models[:1], pack, OnboardConfig(views=42, samples=1, resolution=48))
+
+
+def test_output_inside_a_pack_or_in_a_non_pack_folder_is_refused(models, tmp_path):
+    pack = onboard(models[:1], tmp_path / "pack", TINY)
+    with pytest.raises(OnboardingError, match="inside the template pack"):
+        onboard(models[:1], pack / "templates" / "nested", TINY)
+    other = tmp_path / "photos"
+    other.mkdir()
+    (other / "holiday.jpg").write_bytes(b"jpeg")
+    with pytest.raises(OnboardingError, match="not a template pack"):
+        onboard(models[:1], other, TINY)
+    assert sorted(p.name for p in other.iterdir()) == ["holiday.jpg"]
+
+
+def test_cancel_mid_render_keeps_the_previous_pack(models, tmp_path):
+    pack = onboard(models[:1], tmp_path / "pack", TINY)
+    before = snapshot(pack)
+    steps = onboard_steps(models, pack, TINY, obj_ids=[1, 2])
+    for _ in range(5):
+        next(steps)
+    assert len(leftovers(pack)) == 1  # the temporary sibling exists while rendering
+    steps.close()
+    assert snapshot(pack) == before
+    assert leftovers(pack) == []
+    assert [s.name for s in bpy.data.scenes if s.name.startswith("CNOS")] == []
+
+
+def test_kill_mid_render_keeps_the_previous_pack(models, tmp_path):
+    pack = onboard(models[:1], tmp_path / "pack", TINY)
+    before = snapshot(pack)
+    command = [sys.executable, "-m", "blender_addon.cli", str(models[1]), "--out", str(pack), "--obj-ids", "1",
+               "--views", "12", "--samples", "1", "--resolution", "48"]
+    process = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 60
+    while time.time() < deadline and process.poll() is None and \
+            not any(any(p.rglob("rgb/*.png")) for p in leftovers(pack)):
+        time.sleep(0.005)
+    os.kill(process.pid, signal.SIGKILL)
+    assert process.wait() == -signal.SIGKILL, process.stderr.read().decode()
+    assert snapshot(pack) == before
+    (partial,) = leftovers(pack)
+    assert not (partial / "pack.json").exists()  # nothing a reader would accept
+    onboard(models[:1], pack, TINY, obj_ids=[1])  # the next run removes the dead run's leftovers
+    assert leftovers(pack) == []
