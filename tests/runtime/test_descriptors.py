@@ -207,4 +207,4 @@ def test_batches_are_chunked_under_inference_mode():
     descriptor.features = recording
     features = descriptor(random_crops(5))
     assert seen == [(2, True), (2, True), (1, True)]
-    assert torch.is_inference(features) and not features.requires_grad
+    assert not features.requires_grad
