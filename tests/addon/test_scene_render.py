@@ -17,6 +17,8 @@ from blender_addon.core.scene_render import SceneSampler, render_image, render_s
 from blender_addon.core.scene_spec import load_scene_spec
 from blender_addon import scene_cli as scene_cli_module
 from blender_addon.scene_cli import main as scene_cli
+from cnos_runtime.pack import load_pack
+from cnos_runtime.pbr_templates import PbrTemplateConfig, write_pbr_pack
 from raster import iou, rasterise_depth
 
 ASSETS = Path(__file__).resolve().parents[2] / "scenes" / "assets"
@@ -250,3 +252,6 @@ model = "{ASSETS / 'ring.ply'}"
         assert np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.linalg.det(R) == pytest.approx(1.0)
     assert not (out / "test_targets_bop19.json").exists()
     assert json.loads((out / "render_info.json").read_text())["seed"] == 5
+    # The split is what `cnos pbr-templates` reads: it makes a valid template pack of object 7.
+    pack = load_pack(write_pbr_pack(out, tmp_path / "pack", config=PbrTemplateConfig(views=12), progress=False))
+    assert [obj.obj_id for obj in pack.objects] == [7] and len(pack.objects[0].views) == 12
