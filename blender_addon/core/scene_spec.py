@@ -122,7 +122,8 @@ class SceneSpec:
             images=self.render.images if images is None else _positive(self.path, "--images", images),
             samples=self.render.samples if samples is None else _positive(self.path, "--samples", samples),
         )
-        return dataclasses.replace(self, render=render, seed=self.seed if seed is None else int(seed))
+        return dataclasses.replace(self, render=render,
+                                   seed=self.seed if seed is None else _int(self.path, "--seed", seed, minimum=0))
 
 
 def load_scene_spec(path: str | Path) -> SceneSpec:

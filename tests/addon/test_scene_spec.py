@@ -37,6 +37,8 @@ def test_overrides_replace_the_files_values(tmp_path):
     assert (spec.render.images, spec.render.samples, spec.seed) == (3, 2, 9)
     with pytest.raises(OnboardingError, match="--images"):
         spec.with_overrides(images=0)
+    with pytest.raises(OnboardingError, match="--seed"):
+        spec.with_overrides(seed=-1)
 
 
 @pytest.mark.parametrize("body, problem", [
