@@ -69,7 +69,7 @@ class TemplateJob:
         models = job_models(context)
         try:
             config = onboard_config(settings)
-            obj_ids = parse_obj_ids(settings.obj_ids, len(models))
+            obj_ids = parse_obj_ids(settings.obj_ids)
         except ValueError as error:
             raise OnboardingError(f"CNOS panel settings: {error}") from None
         self.out_dir = output_folder(settings.output_dir)

@@ -47,7 +47,7 @@ class CNOS_PG_settings(bpy.types.PropertyGroup):
         "models_dir": StringProperty(name="Models", description="Folder of PLY/OBJ/glTF/STL models",
                                      subtype="DIR_PATH"),
         "obj_ids": StringProperty(name="Object ids", description="BOP obj_id per model, e.g. \"1 2 5\" "
-                                  "(empty: numbered from 1)"),
+                                  "(empty: the next free ids)"),
         **shared_annotations(),
         "units": EnumProperty(name="Units", description="Model file units (auto decides by size)",
                               items=_enum_items(UNITS), default=DEFAULTS.units),
@@ -64,18 +64,12 @@ def onboard_config(settings) -> OnboardConfig:
                          device=settings.device, depth=settings.depth)
 
 
-def parse_obj_ids(text: str, count: int) -> list[int] | None:
-    """"1 2 5" or "1, 2, 5" -> [1, 2, 5]; empty -> None. Raises ValueError unless there is one id per model."""
-    fields = text.replace(",", " ").split()
-    if not fields:
-        return None
+def parse_obj_ids(text: str) -> list[int] | None:
+    """"1 2 5" or "1, 2, 5" -> [1, 2, 5]; empty -> None (the core checks one distinct id per model)."""
     try:
-        ids = [int(field) for field in fields]
+        return [int(field) for field in text.replace(",", " ").split()] or None
     except ValueError:
         raise ValueError(f"object ids must be integers, got {text!r}") from None
-    if len(ids) != count or len(set(ids)) != count or min(ids) < 1:
-        raise ValueError(f"need {count} distinct positive object ids (one per model), got {text!r}")
-    return ids
 
 
 def apply_preferences(settings, preferences) -> None:

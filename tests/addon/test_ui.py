@@ -192,7 +192,7 @@ def test_render_operator_rejects_bad_object_ids(addon, cone, tmp_path):
     with pytest.raises(RuntimeError, match="object ids must be integers"):
         bpy.ops.cnos.render_templates()
     addon.obj_ids = "1 2"
-    with pytest.raises(RuntimeError, match="need 1 distinct positive object ids"):
+    with pytest.raises(RuntimeError, match="got 2 obj ids for 1 models"):
         bpy.ops.cnos.render_templates()
     assert not any(tmp_path.iterdir())
 
