@@ -28,6 +28,7 @@ def dataset_and_bank(tmp_path_factory):
     targets = write_test_split(root, rng, images=4)
     # Image 3 is left out of the targets: infer-bop must not process it.
     bop_io.save_json_atomic(root / bop_io.TARGETS_FILE, [t for t in targets if t["im_id"] != 3])
+    bop_io.save_json_atomic(root / "one_image_targets.json", [t for t in targets if t["im_id"] == 1])
     pack = write_pbr_pack(root, work / "pack", config=PbrTemplateConfig(views=12, resolution=64), progress=False)
     bank_path = save_bank(build_bank(load_pack(pack), build_descriptor("efficientnet_lite0"), progress=False),
                           work / "bank.safetensors")
@@ -61,12 +62,17 @@ def test_gt_proposals_run_only_the_targets_and_evaluate(dataset_and_bank, tmp_pa
     assert report.counts["results_evaluated"] == report.counts["gt"] == 6
 
 
+@pytest.mark.slow
 def test_classical_proposals_find_something(dataset_and_bank, tmp_path):
     root, bank = dataset_and_bank
-    assert infer(root, "--bank", bank, "--proposals", "classical", "--method", "cnos", "--out", tmp_path) == 0
-    report = evaluate(tmp_path / "cnos_synth-test.json", root, "test", EvaluationConfig())
-    # Uniformly coloured boxes on a uniform grey background are easy segments for Felzenszwalb.
-    assert report.stats["AP50"] > 0.3
+    # One image: the classical proposer works at width 640 and describes up to 200 regions (~20 s on CPU).
+    assert infer(root, "--bank", bank, "--proposals", "classical", "--method", "cnos", "--out", tmp_path,
+                 "--targets", "one_image_targets.json") == 0
+    config = EvaluationConfig(targets_filename="one_image_targets.json")
+    report = evaluate(tmp_path / "cnos_synth-test.json", root, "test", config)
+    # Uniform boxes on a uniform grey background are easy segments: at least one object is found at IoU 0.5
+    # with the top score (AP50 of that object 1, of the other >= 0 -> mean >= 0.5).
+    assert report.stats["AP50"] >= 0.5
 
 
 def test_bad_method_name_and_missing_targets(dataset_and_bank, tmp_path):
