@@ -146,6 +146,7 @@ def import_model(path, units: str = "auto"):
     if decided == "mm":
         mesh.transform(Matrix.Scale(1e-3, 4))
     mesh.update()
+    bpy.context.view_layer.update()
     obj["cnos_units"], obj["cnos_units_reason"] = decided, reason
     obj["cnos_source"] = str(path)
     _setup_materials(obj, path, texture)

@@ -1,0 +1,83 @@
+"""Model import: formats, units, materials, and the numpy EXR reader/writer against OpenEXR."""
+
+import bpy
+import numpy as np
+import OpenEXR
+import pytest
+import trimesh
+
+from blender_addon.core.exr import read_exr, write_depth_exr
+from blender_addon.core.model_import import import_model, mesh_vertices
+
+
+def _base_color_source(obj):
+    (slot,) = obj.material_slots
+    bsdf = next(n for n in slot.material.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
+    links = bsdf.inputs["Base Color"].links
+    return links[0].from_node if links else None
+
+
+def test_bop_ply_with_vertex_colours(shared_real):
+    obj = import_model(shared_real / "lm_example" / "obj_000005.ply")
+    assert obj["cnos_units"] == "mm" and "auto -> mm" in obj["cnos_units_reason"]
+    extent = mesh_vertices(obj).max(axis=0) - mesh_vertices(obj).min(axis=0)
+    np.testing.assert_allclose(extent, [0.1008, 0.1818, 0.1937], atol=1e-3)  # metres in Blender
+    assert _base_color_source(obj).type == "VERTEX_COLOR"
+
+
+def test_bop_ply_with_texture_gets_a_uv_map_and_the_image(shared_real):
+    obj = import_model(shared_real / "cnos_demo" / "hope_000002.ply")
+    source = _base_color_source(obj)
+    assert source.type == "TEX_IMAGE" and source.image.size[0] > 0
+    assert "UVMap" in obj.data.uv_layers and "texture_u" not in obj.data.attributes
+    uv = np.empty(len(obj.data.loops) * 2, np.float32)
+    obj.data.uv_layers["UVMap"].data.foreach_get("uv", uv)
+    first_vertex_loop = next(loop for loop in obj.data.loops if loop.vertex_index == 0)
+    np.testing.assert_allclose(uv.reshape(-1, 2)[first_vertex_loop.index], [0.5046, 0.3260], atol=1e-4)
+
+
+@pytest.mark.parametrize("suffix", [".obj", ".glb", ".stl"])
+def test_other_formats_import_in_metres_with_a_material(tmp_path, suffix):
+    path = tmp_path / f"box{suffix}"
+    trimesh.creation.box((0.04, 0.06, 0.1)).export(path)
+    obj = import_model(path, units="auto")
+    assert obj["cnos_units"] == "m"
+    assert sorted(obj.dimensions) == pytest.approx([0.04, 0.06, 0.1], abs=1e-6)
+    assert obj.material_slots and obj.material_slots[0].material is not None
+    assert np.allclose(np.asarray(obj.matrix_world), np.eye(4))
+
+
+def test_explicit_units_override_auto(tmp_path):
+    path = tmp_path / "small_mm.stl"
+    trimesh.creation.box((4.0, 6.0, 8.0)).export(path)  # 8 mm: auto would call it metres
+    assert import_model(path)["cnos_units"] == "m"
+    obj = import_model(path, units="mm")
+    assert sorted(obj.dimensions) == pytest.approx([0.004, 0.006, 0.008], abs=1e-7)
+
+
+def test_gltf_pbr_material_is_kept(tmp_path):
+    mesh = trimesh.creation.box((0.05, 0.05, 0.05))
+    mesh.visual = trimesh.visual.TextureVisuals(material=trimesh.visual.material.PBRMaterial(
+        name="brushed", baseColorFactor=[200, 30, 30, 255], metallicFactor=0.8, roughnessFactor=0.3))
+    mesh.export(tmp_path / "pbr.glb")
+    obj = import_model(tmp_path / "pbr.glb")
+    material = obj.material_slots[0].material
+    bsdf = next(n for n in material.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
+    assert bsdf.inputs["Metallic"].default_value == pytest.approx(0.8)
+    assert bsdf.inputs["Roughness"].default_value == pytest.approx(0.3)
+
+
+def test_exr_writer_is_read_by_openexr_and_the_reader_matches_openexr(tmp_path):
+    depth = np.random.default_rng(0).uniform(100, 900, (37, 53)).astype(np.float32)
+    depth[:10] = 0
+    write_depth_exr(tmp_path / "d.exr", depth)
+    np.testing.assert_array_equal(OpenEXR.File(str(tmp_path / "d.exr")).channels()["Z"].pixels, depth)
+    np.testing.assert_array_equal(read_exr(tmp_path / "d.exr")["Z"], depth)
+    rgba = np.random.default_rng(1).random((9, 7, 4)).astype(np.float32)
+    z = np.random.default_rng(2).random((9, 7)).astype(np.float32)
+    parts = [OpenEXR.Part({"compression": OpenEXR.NO_COMPRESSION}, {"RGBA": rgba}, name="ViewLayer.Combined"),
+             OpenEXR.Part({"compression": OpenEXR.NO_COMPRESSION}, {"Z": z}, name="ViewLayer.Depth")]
+    OpenEXR.File(parts).write(str(tmp_path / "multi.exr"))
+    channels = read_exr(tmp_path / "multi.exr")
+    np.testing.assert_array_equal(channels["ViewLayer.Combined.A"], rgba[..., 3])
+    np.testing.assert_array_equal(channels["ViewLayer.Depth.Z"], z)
