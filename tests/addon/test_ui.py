@@ -231,3 +231,14 @@ def test_cancelled_first_render_leaves_no_pack(addon, cone, tmp_path):
     assert job.step() is not None
     job.cancel()
     assert not any(tmp_path.iterdir())
+
+
+def test_job_reports_progress_up_to_every_view(addon, cone, tmp_path):
+    _tiny(addon, tmp_path / "pack")
+    steps = []
+    pack = TemplateJob(bpy.context).run(steps.append)
+    done = [step.done for step in steps]
+    assert done == sorted(done) and done[-1] == steps[-1].total == 12
+    assert {step.total for step in steps} == {12}
+    assert pack == tmp_path / "pack" and (pack / "pack.json").is_file()
+    assert cone.select_get()  # the user's selection survives the render
