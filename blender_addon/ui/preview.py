@@ -13,9 +13,10 @@ from ..core.viewpoints import icosphere_viewpoints, look_at
 COLLECTION_NAME = "CNOS Preview"
 
 
-def bounding_sphere(obj) -> tuple[np.ndarray, float]:
-    """World-space bounding-box centre of a mesh object and the radius of the sphere about it holding every vertex."""
-    mesh = obj.data
+def bounding_sphere(obj, depsgraph) -> tuple[np.ndarray, float]:
+    """World-space bounding-box centre of the evaluated mesh (modifiers applied, as rendered) and the radius of
+    the sphere about it holding every vertex: the framing the core's onboarding uses."""
+    mesh = obj.evaluated_get(depsgraph).data
     local = np.empty(len(mesh.vertices) * 3, dtype=np.float64)
     mesh.vertices.foreach_get("co", local)
     world = local.reshape(-1, 3) @ np.asarray(obj.matrix_world)[:3, :3].T + np.asarray(obj.matrix_world)[:3, 3]
@@ -43,10 +44,11 @@ def show(context, objects, config: OnboardConfig) -> list:
     active = context.view_layer.objects.active
     collection = _collection(context)
     cameras = []
+    depsgraph = context.evaluated_depsgraph_get()
     for obj in objects:
         if not obj.data.vertices:
             continue
-        center, radius = bounding_sphere(obj)
+        center, radius = bounding_sphere(obj, depsgraph)
         distance = framing_distance(radius, config.fov_deg, config.margin)
         directions = icosphere_viewpoints(config.subdivisions, keep_preview=True, center=tuple(center),
                                           radius=distance, collection=collection)

@@ -114,14 +114,14 @@ def test_preview_cameras_sit_on_the_icosphere_and_look_at_the_centre(addon, cone
     assert len(cameras) == int(views)
     assert len(spheres) == 1 and len(spheres[0].data.vertices) == int(views)
 
-    center, _ = bounding_sphere(cone)
+    center, _ = bounding_sphere(cone, bpy.context.evaluated_depsgraph_get())
     positions = np.array([camera.matrix_world.translation for camera in cameras])
     distances = np.linalg.norm(positions - center, axis=1)
     np.testing.assert_allclose(distances, distances[0], rtol=1e-5)
     sphere_world = np.array([spheres[0].matrix_world @ v.co for v in spheres[0].data.vertices])
     gaps = np.linalg.norm(positions[:, None] - sphere_world[None], axis=2).min(axis=1)
     assert gaps.max() < 1e-4 * distances[0]  # float32 mesh vertices
-    for camera, position in zip(cameras, positions):
+    for camera, position in zip(cameras, positions, strict=True):
         forward = -np.array(camera.matrix_world.to_3x3().col[2])
         assert np.dot(forward, (center - position) / np.linalg.norm(center - position)) > 1 - 1e-6
 
