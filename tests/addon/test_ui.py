@@ -157,6 +157,7 @@ def test_render_operator_writes_a_pack_of_the_selected_object(addon, cone, tmp_p
 
 
 def test_preview_cameras_are_the_template_cameras(addon, cone, tmp_path):
+    cone.modifiers.new("copies", "ARRAY").count = 3  # the rendered mesh is three cones: framing must follow it
     _tiny(addon, tmp_path / "pack", obj_ids="1")
     assert bpy.ops.cnos.render_templates() == {"FINISHED"}
     assert bpy.ops.cnos.preview_cameras() == {"FINISHED"}
