@@ -50,15 +50,14 @@ def object_scores(query: torch.Tensor, bank: torch.Tensor, aggregation: str, top
             "(expected [P, C] and [O, V, C])"
         )
     num_objects, num_views, dim = bank.shape
-    templates = F.normalize(bank.float(), dim=-1).reshape(num_objects * num_views, dim).T
+    templates = bank.float().reshape(num_objects * num_views, dim)  # a view: the bank is not copied
+    inverse_norms = torch.linalg.vector_norm(templates, dim=1).clamp_(min=1e-12).reciprocal_()
     query = F.normalize(query.float(), dim=-1)
     chunk = max(1, MAX_CHUNK_ELEMENTS // max(1, num_objects * num_views))
-    scores = [
-        aggregate_views(
-            (rows @ templates).clamp_(0.0, 1.0).view(len(rows), num_objects, num_views), aggregation, top_k
-        )
-        for rows in query.split(chunk)
-    ]
+    scores = []
+    for rows in query.split(chunk):
+        similarity = (rows @ templates.T).mul_(inverse_norms).clamp_(0.0, 1.0)
+        scores.append(aggregate_views(similarity.view(len(rows), num_objects, num_views), aggregation, top_k))
     return torch.cat(scores) if scores else query.new_zeros((0, num_objects))
 
 

@@ -1,0 +1,190 @@
+"""Runtime figures on this machine: per-stage seconds per image, matching speed, peak memory vs proposals.
+
+    python benchmarks/runtime.py [--image PATH] [--repeats 3] [--sam vit_b] [--device cpu]
+
+1. Per stage (proposals, descriptors, matching) per image, medians over `--repeats`, with the `classical`
+   proposer (and SAM with random weights when `--sam` names a model: its masks are then meaningless, its
+   time is real) for `efficientnet_lite0` (shipped weights) and `dinov2_vits14` (random weights), against a
+   bank of 10 objects x 42 views.
+2. Matching alone: 200 proposals against 1,000 objects x 42 views (target <= 0.25 s on CPU).
+3. Peak RSS of the stages after the proposer for 50 vs 500 proposals, each in its own subprocess
+   (target: flat within 10 %). The proposals' own masks are listed apart: they are the proposer's output.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from cnos_runtime.bank import Bank  # noqa: E402
+from cnos_runtime.config import MatchingConfig, PreprocessConfig, SamConfig  # noqa: E402
+from cnos_runtime.descriptors import RANDOM_WEIGHTS, build_descriptor  # noqa: E402
+from cnos_runtime.images import load_rgb  # noqa: E402
+from cnos_runtime.matching import match  # noqa: E402
+from cnos_runtime.proposals import Proposals, build_proposer  # noqa: E402
+from cnos_runtime.segmenter import STAGES, Segmenter  # noqa: E402
+
+DEFAULT_IMAGE = REPO.parent / "shared" / "data" / "real" / "cnos_demo" / "bba_sauce_rgb.png"
+DESCRIPTOR_WEIGHTS = {"efficientnet_lite0": None, "dinov2_vits14": RANDOM_WEIGHTS}
+
+
+def random_bank(descriptor, objects: int, views: int, seed: int = 0) -> Bank:
+    """A bank of random unit descriptors with the metadata `cnos bank` would record for `descriptor`."""
+    generator = torch.Generator().manual_seed(seed)
+    descriptors = torch.nn.functional.normalize(torch.randn(objects, views, descriptor.dim, generator=generator), dim=-1)
+    metadata = {"descriptor": descriptor.name, "weights_sha256": descriptor.weights_sha256,
+                "input_size": descriptor.input_size, "descriptor_dim": descriptor.dim,
+                "preprocess": asdict(PreprocessConfig())}
+    return Bank(descriptors, list(range(1, objects + 1)), metadata)
+
+
+def synthetic_image(height: int = 480, width: int = 640) -> np.ndarray:
+    rng = np.random.default_rng(0)
+    image = np.full((height, width, 3), 140.0) + rng.normal(0, 6, (height, width, 3))
+    image[100:260, 80:240] = (200, 40, 40)
+    image[250:420, 350:520] = (40, 70, 190)
+    return np.clip(image, 0, 255).astype(np.uint8)
+
+
+def stage_timings(image: np.ndarray, proposers: dict, repeats: int, device: str) -> None:
+    print(f"\n## Per stage, per image ({image.shape[1]}x{image.shape[0]}), median of {repeats}, {device}")
+    print(f"{'proposer':<16}{'descriptor':<20}{'proposals':>8}" + "".join(f"{s + ' s':>14}" for s in STAGES))
+    for proposer_name, proposer in proposers.items():
+        for name, weights in DESCRIPTOR_WEIGHTS.items():
+            descriptor = build_descriptor(name, weights=weights, device=device)
+            segmenter = Segmenter(random_bank(descriptor, 10, 42), proposer=proposer, descriptor=descriptor)
+            segmenter.segment(image)  # warm-up
+            runs, counts = [], []
+            for _ in range(repeats):
+                proposals = proposer(image)
+                counts.append(len(proposals))
+                runs.append(segmenter.segment(image).timings)
+            medians = [statistics.median(run[stage] for run in runs) for stage in STAGES]
+            print(f"{proposer_name:<16}{name:<20}{statistics.median(counts):>8.0f}"
+                  + "".join(f"{value:>14.3f}" for value in medians))
+
+
+def matching_timings(repeats: int, device: str) -> None:
+    print(f"\n## Matching 200 proposals x 1000 objects x 42 views, median of {repeats}, {device}")
+    for dim in (384, 1024):
+        generator = torch.Generator().manual_seed(0)
+        bank = torch.randn(1000, 42, dim, generator=generator).to(device)
+        query = torch.randn(200, dim, generator=generator).to(device)
+        boxes = (torch.rand(200, 4, generator=generator) * 300).sort(dim=1).values[:, [0, 1, 2, 3]].to(device)
+        for aggregation in ("mean_top_k", "mean", "median", "max"):
+            config = MatchingConfig(aggregation=aggregation)
+            match(query, bank, boxes, config)  # warm-up
+            seconds = []
+            for _ in range(repeats):
+                if device.startswith("cuda"):
+                    torch.cuda.synchronize()
+                start = time.perf_counter()
+                match(query, bank, boxes, config)
+                if device.startswith("cuda"):
+                    torch.cuda.synchronize()
+                seconds.append(time.perf_counter() - start)
+            print(f"C={dim:<5} {aggregation:<11} {statistics.median(seconds):.3f} s (target <= 0.25 s)")
+
+
+class FixedProposer:
+    def __init__(self, proposals: Proposals):
+        self.proposals = proposals
+
+    def __call__(self, image):
+        return self.proposals
+
+
+def random_proposals(count: int, height: int, width: int, seed: int = 0) -> Proposals:
+    """`count` random rectangles, each at least 8 % of the image side (they pass the reference filter)."""
+    rng = np.random.default_rng(seed)
+    masks = torch.zeros(count, height, width, dtype=torch.bool)
+    for mask in masks:
+        h, w = rng.integers(height // 12, height // 2), rng.integers(width // 12, width // 2)
+        y, x = rng.integers(0, height - h), rng.integers(0, width - w)
+        mask[y:y + h, x:x + w] = True
+    return Proposals.from_masks(masks, torch.ones(count))
+
+
+def memory_child(count: int, descriptor_name: str) -> None:
+    """(subprocess) Peak RSS while segmenting with `count` fixed proposals; prints one JSON line."""
+    def status_mb(key: str) -> float:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(key + ":"):
+                return int(line.split()[1]) / 1024
+        raise RuntimeError(key)
+
+    descriptor = build_descriptor(descriptor_name, weights=DESCRIPTOR_WEIGHTS[descriptor_name])
+    image = synthetic_image()
+    proposals = random_proposals(count, *image.shape[:2])
+    segmenter = Segmenter(random_bank(descriptor, 100, 42), FixedProposer(proposals), descriptor)
+    before = status_mb("VmRSS")
+    Path("/proc/self/clear_refs").write_text("5")  # reset the peak (VmHWM) to the current RSS
+    segmenter.segment(image)
+    print(json.dumps({"proposals": count, "rss_before_mb": before, "peak_mb": status_mb("VmHWM"),
+                      "masks_mb": proposals.masks.numel() / 2**20}))
+
+
+def memory_figures(descriptor_name: str) -> None:
+    print(f"\n## Peak RSS of filter + crops + descriptors + matching, {descriptor_name}, 640x480, "
+          "100 objects x 42 views (one subprocess each)")
+    rows = []
+    for count in (50, 500):
+        output = subprocess.run([sys.executable, __file__, "--memory-child", str(count), "--descriptor",
+                                 descriptor_name], check=True, capture_output=True, text=True).stdout
+        rows.append(json.loads(output.strip().splitlines()[-1]))
+    for row in rows:
+        print(f"{row['proposals']:>4} proposals: RSS before {row['rss_before_mb']:7.1f} MB (incl. masks "
+              f"{row['masks_mb']:5.1f} MB), peak {row['peak_mb']:7.1f} MB, "
+              f"growth during segment {row['peak_mb'] - row['rss_before_mb']:6.1f} MB")
+    ratio = rows[1]["peak_mb"] / rows[0]["peak_mb"]
+    growth = [row["peak_mb"] - row["rss_before_mb"] for row in rows]
+    print(f"peak ratio 500 / 50: {ratio:.3f} (target <= 1.10); growth ratio {growth[1] / max(growth[0], 1e-6):.2f}")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--image", type=Path, default=DEFAULT_IMAGE, help="RGB image (default: the CNOS demo photo)")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--sam", choices=("vit_b", "vit_l", "vit_h"), help="also time SAM (random weights)")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--only", choices=("stages", "matching", "memory"), help="run one section")
+    parser.add_argument("--memory-child", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--descriptor", default="efficientnet_lite0", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.memory_child is not None:
+        memory_child(args.memory_child, args.descriptor)
+        return 0
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}")
+    if args.only in (None, "stages"):
+        image = load_rgb(args.image) if args.image.is_file() else synthetic_image()
+        proposers = {"classical": build_proposer("classical")}
+        if args.sam:
+            from segment_anything import sam_model_registry
+
+            from cnos_runtime.proposals.sam import SamProposer
+
+            sam = sam_model_registry[args.sam](checkpoint=None).to(args.device).eval()
+            proposers[f"sam {args.sam} (random)"] = SamProposer(sam, SamConfig(model_type=args.sam))
+        stage_timings(image, proposers, args.repeats, args.device)
+    if args.only in (None, "matching"):
+        matching_timings(max(args.repeats, 5), args.device)
+    if args.only in (None, "memory"):
+        for name in DESCRIPTOR_WEIGHTS:
+            memory_figures(name)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
