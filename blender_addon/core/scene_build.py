@@ -12,10 +12,11 @@ import bpy
 import numpy as np
 
 from .config import OnboardConfig
+from .errors import OnboardingError
 from .model_import import import_model, mesh_vertices
 from .placement import PlacementModel
 from .render import create_render_scene
-from .scene_spec import SceneSpec
+from .scene_spec import ObjectSpec, SceneSpec
 
 
 @dataclass
@@ -55,6 +56,7 @@ def derived_intrinsics(spec: SceneSpec) -> np.ndarray:
 
 
 def mesh_triangles(obj) -> np.ndarray:
+    """The mesh's triangles [M, 3] (polygons split as Blender renders them)."""
     mesh = obj.data
     mesh.calc_loop_triangles()
     triangles = np.empty(len(mesh.loop_triangles) * 3, np.int32)
@@ -102,29 +104,43 @@ def _world(scene, spec: SceneSpec) -> None:
 
 
 def build_scene(spec: SceneSpec) -> BuiltScene:
-    """Import every model (each instance its own object sharing the mesh), add the table and the world."""
+    """Import every model (each instance its own object sharing the mesh), add the table and the world.
+
+    A model that cannot be imported raises OnboardingError naming the spec and the model; nothing is left behind.
+    """
     width, height = spec.render.resolution
     config = OnboardConfig(samples=spec.render.samples, denoise=spec.render.denoise, seed=spec.seed,
                            resolution=max(width, height))
     scene = create_render_scene(config)
     scene.render.film_transparent = False  # the world and the table are the background here
     _world(scene, spec)
-    instances, models = [], {}
-    for entry in (*spec.objects, *spec.distractors):
-        base = import_model(entry.model, units=entry.units)
-        _link_only_to(base, scene)
-        if entry.obj_id is not None:
-            models[entry.obj_id] = base
-        placement = PlacementModel(vertices=mesh_vertices(base) * 1000.0, faces=mesh_triangles(base),
-                                   orientation=entry.orientation or spec.placement.orientation)
-        for copy_index in range(entry.instances):
-            obj = base if copy_index == 0 else base.copy()
-            if copy_index:
-                scene.collection.objects.link(obj)
-            obj.pass_index = len(instances) + 1
-            instances.append(Instance(obj=obj, obj_id=entry.obj_id, pass_index=obj.pass_index, placement=placement))
-    return BuiltScene(scene=scene, instances=instances, table=_table(scene, spec), models=models,
-                      K=derived_intrinsics(spec), width=width, height=height)
+    built = BuiltScene(scene=scene, instances=[], table=_table(scene, spec), models={},
+                       K=derived_intrinsics(spec), width=width, height=height)
+    try:
+        for entry in (*spec.objects, *spec.distractors):
+            _add_instances(built, entry, spec.placement.orientation)
+    except OnboardingError as error:
+        remove_scene(built)
+        raise OnboardingError(f"{spec.path}: {error}") from None
+    except BaseException:
+        remove_scene(built)
+        raise
+    return built
+
+
+def _add_instances(built: BuiltScene, entry: ObjectSpec, default_orientation: str) -> None:
+    base = import_model(entry.model, units=entry.units)
+    _link_only_to(base, built.scene)
+    if entry.obj_id is not None:
+        built.models[entry.obj_id] = base
+    placement = PlacementModel(vertices=mesh_vertices(base) * 1000.0, faces=mesh_triangles(base),
+                               orientation=entry.orientation or default_orientation)
+    for copy_index in range(entry.instances):
+        obj = base if copy_index == 0 else base.copy()
+        if copy_index:
+            built.scene.collection.objects.link(obj)
+        obj.pass_index = len(built.instances) + 1
+        built.instances.append(Instance(obj=obj, obj_id=entry.obj_id, pass_index=obj.pass_index, placement=placement))
 
 
 def remove_scene(built: BuiltScene) -> None:

@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import bpy
 import numpy as np
 import pytest
 import trimesh
@@ -211,6 +212,18 @@ def test_refuses_to_replace_a_folder_that_is_not_a_rendered_dataset(tmp_path):
     with pytest.raises(OnboardingError, match="photos.*not a rendered scene dataset"):
         next(render_scene_steps(spec, precious))
     assert os.listdir(precious) == ["holiday.jpg"]
+
+
+def test_a_corrupt_model_names_the_spec_and_the_model_and_leaves_nothing(tmp_path):
+    broken = tmp_path / "broken.ply"
+    broken.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n1\n")
+    spec = load_scene_spec(write_spec(tmp_path, SPEC.replace(str(ASSETS / "mug.ply"), str(broken))))
+    scenes, objects = len(bpy.data.scenes), len(bpy.data.objects)
+    with pytest.raises(OnboardingError) as caught:
+        next(render_scene_steps(spec, tmp_path / "out"))
+    assert str(spec.path) in str(caught.value) and str(broken) in str(caught.value)
+    assert (len(bpy.data.scenes), len(bpy.data.objects)) == (scenes, objects)
+    assert not (tmp_path / "out").exists() and not list(tmp_path.glob(".out.*"))
 
 
 def test_train_pbr_split(tmp_path):
