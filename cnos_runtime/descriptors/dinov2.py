@@ -2,16 +2,20 @@
 
 Official Meta checkpoints (`dinov2_vitl14_pretrain.pth`: `cls_token`, `pos_embed` at 37x37, `mask_token`,
 `blocks.N.ls1.gamma`, ViT-G's `mlp.w12`/`mlp.w3`) and timm checkpoints are both converted by timm's own
-`checkpoint_filter_fn`: it drops `mask_token`, renames the SwiGLU weights and resamples `pos_embed` (bicubic)
-to the 16x16 grid of a 224x224 input.
+`checkpoint_filter_fn` (drops `mask_token`, renames the SwiGLU weights). `pos_embed` is first resampled to the
+16x16 grid of a 224x224 input exactly as DINOv2's `interpolate_pos_encoding` does at run time (bicubic, scale
+factor (16 + 0.1) / 37), so the features equal those of the reference torch.hub model at 224 px.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import math
+
 import timm
 import torch
+import torch.nn.functional as F
 from timm.models.vision_transformer import checkpoint_filter_fn
 
 from ..errors import CnosError
@@ -37,10 +41,24 @@ def _listing(keys: list[str], limit: int = 8) -> str:
     return f"{shown}{', ...' if len(keys) > limit else ''} ({len(keys)})"
 
 
+def resample_pos_embed_as_dinov2(pos_embed: torch.Tensor, grid: int) -> torch.Tensor:
+    """[1, 1 + M*M, C] -> [1, 1 + grid*grid, C] with the formula of DINOv2's `interpolate_pos_encoding`."""
+    old = math.isqrt(pos_embed.shape[1] - 1)
+    if old == grid:
+        return pos_embed
+    patches = pos_embed[:, 1:].float().reshape(1, old, old, -1).permute(0, 3, 1, 2)
+    scale = (grid + 0.1) / old  # DINOv2 adds 0.1 "to avoid floating point error in the interpolation"
+    patches = F.interpolate(patches, scale_factor=(scale, scale), mode="bicubic")
+    patches = patches.permute(0, 2, 3, 1).reshape(1, grid * grid, -1)
+    return torch.cat([pos_embed[:, :1].float(), patches], dim=1).to(pos_embed.dtype)
+
+
 def load_dinov2_weights(model: torch.nn.Module, path: Path, name: str) -> None:
     """Load a Meta or timm DINOv2 checkpoint into `model`; any key or shape mismatch raises CnosError."""
-    state = load_state_dict_safely(path)
+    state = dict(load_state_dict_safely(path))
     try:
+        if "pos_embed" in state:
+            state["pos_embed"] = resample_pos_embed_as_dinov2(state["pos_embed"], model.patch_embed.grid_size[0])
         state = checkpoint_filter_fn(state, model, interpolation="bicubic", antialias=False)
         result = model.load_state_dict(state, strict=False)
     except (RuntimeError, KeyError, ValueError, TypeError, AttributeError) as error:

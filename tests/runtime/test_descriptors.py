@@ -94,13 +94,15 @@ def test_loads_official_meta_checkpoint(tmp_path):
     loaded = descriptor.model.state_dict()
     for key in ("cls_token", "patch_embed.proj.weight", "blocks.0.ls1.gamma", "blocks.11.mlp.fc2.weight", "norm.bias"):
         torch.testing.assert_close(loaded[key], state[key])
-    # pos_embed: the cls entry is kept, the 37x37 grid is resampled (bicubic) to 16x16 for 224 px input.
+    # pos_embed: the cls entry is kept, the 37x37 grid is resampled to 16x16 for 224 px input the way DINOv2's
+    # interpolate_pos_encoding does it at run time: bicubic with scale factor (224 / 14 + 0.1) / 37.
     assert loaded["pos_embed"].shape == (1, 1 + 16 * 16, 384)
     torch.testing.assert_close(loaded["pos_embed"][:, 0], state["pos_embed"][:, 0])
     grid = state["pos_embed"][0, 1:].reshape(1, 37, 37, 384).permute(0, 3, 1, 2)
-    resampled = F.interpolate(grid, size=(16, 16), mode="bicubic", align_corners=False)
-    torch.testing.assert_close(loaded["pos_embed"][0, 1:], resampled.permute(0, 2, 3, 1).reshape(256, 384),
-                               atol=1e-5, rtol=1e-4)
+    resampled = F.interpolate(grid, scale_factor=16.1 / 37, mode="bicubic")
+    torch.testing.assert_close(loaded["pos_embed"][0, 1:], resampled.permute(0, 2, 3, 1).reshape(256, 384))
+    plain = F.interpolate(grid, size=(16, 16), mode="bicubic").permute(0, 2, 3, 1).reshape(256, 384)
+    assert not torch.allclose(loaded["pos_embed"][0, 1:], plain, atol=1e-4)  # the offset matters
     assert descriptor.weights_sha256 == weights.sha256_file(path)
     random = build_descriptor("dinov2_vits14", weights=RANDOM_WEIGHTS)
     assert not torch.allclose(descriptor(random_crops(1)), random(random_crops(1)))
