@@ -43,6 +43,7 @@ render = bpy.ops.cnos.render_templates()
 print("RESULT", json.dumps({{
     "enabled": addon_utils.check("{EXTENSION_MODULE}"),
     "module_file": sys.modules["{EXTENSION_MODULE}"].__file__,
+    "preferences_views": bpy.context.preferences.addons["{EXTENSION_MODULE}"].preferences.views,
     "preview": sorted(preview), "cameras": len(bpy.data.cameras), "render": sorted(render)}}))
 """
 
@@ -93,6 +94,7 @@ def test_built_extension_installs_enables_and_renders_without_extra_modules(tmp_
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     result = json.loads(run.stdout.split("RESULT ", 1)[1].splitlines()[0])
     assert result["enabled"] == [True, True]
+    assert result["preferences_views"] == "42"
     assert Path(result["module_file"]).is_relative_to(tmp_path / "user")
     assert result["preview"] == ["FINISHED"] and result["cameras"] == 12
     assert result["render"] == ["FINISHED"]
