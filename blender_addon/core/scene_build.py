@@ -131,7 +131,7 @@ def build_scene(spec: SceneSpec) -> BuiltScene:
 def _add_instances(built: BuiltScene, entry: ObjectSpec, default_orientation: str) -> None:
     base = import_model(entry.model, units=entry.units)
     _link_only_to(base, built.scene)
-    if entry.obj_id is not None:
+    if entry.is_target:
         built.models[entry.obj_id] = base
     placement = PlacementModel(vertices=mesh_vertices(base) * 1000.0, faces=mesh_triangles(base),
                                orientation=entry.orientation or default_orientation)

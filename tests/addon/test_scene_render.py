@@ -14,7 +14,7 @@ from PIL import Image
 
 from blender_addon.core.errors import OnboardingError
 from blender_addon.core.scene_build import build_scene, remove_scene
-from blender_addon.core.scene_render import SceneSampler, render_image, render_scene_steps
+from blender_addon.core.scene_render import SceneSampler, render_image, render_scene, render_scene_steps
 from blender_addon.core.scene_spec import load_scene_spec
 from blender_addon import scene_cli as scene_cli_module
 from blender_addon.scene_cli import main as scene_cli
@@ -210,7 +210,7 @@ def test_refuses_to_replace_a_folder_that_is_not_a_rendered_dataset(tmp_path):
     (precious / "holiday.jpg").write_bytes(b"\xff\xd8")
     spec = load_scene_spec(write_spec(tmp_path))
     with pytest.raises(OnboardingError, match="photos.*not a rendered scene dataset"):
-        next(render_scene_steps(spec, precious))
+        render_scene(spec, precious)
     assert os.listdir(precious) == ["holiday.jpg"]
 
 
@@ -220,7 +220,7 @@ def test_a_corrupt_model_names_the_spec_and_the_model_and_leaves_nothing(tmp_pat
     spec = load_scene_spec(write_spec(tmp_path, SPEC.replace(str(ASSETS / "mug.ply"), str(broken))))
     scenes, objects = len(bpy.data.scenes), len(bpy.data.objects)
     with pytest.raises(OnboardingError) as caught:
-        next(render_scene_steps(spec, tmp_path / "out"))
+        render_scene(spec, tmp_path / "out", progress=lambda step: pytest.fail(f"no step expected, got {step}"))
     assert str(spec.path) in str(caught.value) and str(broken) in str(caught.value)
     assert (len(bpy.data.scenes), len(bpy.data.objects)) == (scenes, objects)
     assert not (tmp_path / "out").exists() and not list(tmp_path.glob(".out.*"))
