@@ -49,6 +49,13 @@ def _to_jsonable(value: Any) -> Any:
     return value
 
 
+def default_mode(directory: bool = False) -> int:
+    """The permissions a plain open()/mkdir() would give under the current umask (mkstemp/mkdtemp use 0600/0700)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return (0o777 if directory else 0o666) & ~umask
+
+
 def save_json_atomic(path: str | Path, obj: Any) -> Path:
     """Write `obj` as JSON via a temporary sibling file renamed into place (numpy values are converted)."""
     path = Path(path)
@@ -57,6 +64,7 @@ def save_json_atomic(path: str | Path, obj: Any) -> Path:
     try:
         with os.fdopen(handle, "w", encoding="utf-8") as out:
             json.dump(_to_jsonable(obj), out, indent=2)
+        os.chmod(temp_name, default_mode())
         os.replace(temp_name, path)
     except BaseException:
         Path(temp_name).unlink(missing_ok=True)

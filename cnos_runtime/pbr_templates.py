@@ -278,6 +278,7 @@ def write_pbr_pack(dataset_root: str | Path, out: str | Path, split: str = "trai
                             f"{config.min_visib_fract}; lower --min-visib or render more images")
     out.parent.mkdir(parents=True, exist_ok=True)
     temp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    os.chmod(temp, bop_io.default_mode(directory=True))
     try:
         entries = []
         with tqdm(total=len(obj_ids) * len(directions), desc="pbr templates", unit="view",

@@ -6,6 +6,8 @@ import os
 import tempfile
 from pathlib import Path
 
+from .bop_io import default_mode
+
 
 def plot_ap_per_object(per_object_ap: dict[int, float | None], mean_ap: float, path: str | Path,
                        title: str = "") -> Path:
@@ -23,18 +25,19 @@ def plot_ap_per_object(per_object_ap: dict[int, float | None], mean_ap: float, p
         label = "no GT" if per_object_ap[obj_id] is None else f"{per_object_ap[obj_id]:.2f}"
         axes.annotate(label, (bar.get_x() + bar.get_width() / 2, bar.get_height()), ha="center",
                       va="bottom", fontsize=8)
-    axes.axhline(mean_ap, color="tab:red", linestyle="--", label=f"mean AP {mean_ap:.3f}")
-    axes.set_ylim(0, 1.05)
+    axes.axhline(mean_ap, color="tab:red", linestyle="--")
+    axes.set_ylim(0, 1.12)
     axes.set_xlabel("object id")
     axes.set_ylabel("AP (IoU 0.50:0.95)")
-    axes.set_title(title)
-    axes.legend(loc="upper right", fontsize=8)
+    axes.set_title(f"{title}\nmean AP {mean_ap:.3f} (dashed)" if title else f"mean AP {mean_ap:.3f} (dashed)",
+                   fontsize=10)
     figure.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, temp_name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
     os.close(handle)
     try:
         figure.savefig(temp_name, format="png")
+        os.chmod(temp_name, default_mode())
         os.replace(temp_name, path)
     except BaseException:
         Path(temp_name).unlink(missing_ok=True)
