@@ -80,3 +80,13 @@ def test_layout_paths_and_atomic_save(tmp_path):
     assert json.loads(out.read_text()) == {"1": [0, 1, 2], "f": 0.5}
     assert [p.name for p in out.parent.iterdir()] == ["x.json"]
     assert out.stat().st_mode & 0o777 == bop_io.default_mode()  # not mkstemp's private 0600
+
+
+def test_real_linemod_depth_reads_in_mm(shared_real):
+    # A real 640x480 LINEMOD frame (16-bit PNG, depth_scale 1): the table and objects are 0.5-2.5 m away.
+    depth = bop_io.read_depth(shared_real / "lm_example" / "depth.png", 1.0)
+    assert depth.shape == (480, 640) and depth.dtype == np.float32
+    valid = depth[depth > 0]
+    assert valid.size > 0.8 * depth.size
+    assert 500 < np.median(valid) < 2500
+    np.testing.assert_array_equal(bop_io.read_depth(shared_real / "lm_example" / "depth.png", 0.1), depth * np.float32(0.1))
