@@ -59,9 +59,9 @@ def load_dinov2_weights(model: torch.nn.Module, path: Path, name: str) -> None:
     try:
         if "pos_embed" in state:
             state["pos_embed"] = resample_pos_embed_as_dinov2(state["pos_embed"], model.patch_embed.grid_size[0])
-        state = checkpoint_filter_fn(state, model, interpolation="bicubic", antialias=False)
+        state = checkpoint_filter_fn(state, model)  # mask_token, SwiGLU names; pos_embed already fits
         result = model.load_state_dict(state, strict=False)
-    except (RuntimeError, KeyError, ValueError, TypeError, AttributeError) as error:
+    except (RuntimeError, KeyError, IndexError, ValueError, TypeError, AttributeError) as error:
         raise CnosError(f"{path}: checkpoint does not fit {name}: {str(error).strip().splitlines()[0]}") from None
     if result.missing_keys or result.unexpected_keys:
         raise CnosError(

@@ -48,7 +48,7 @@ def build_efficientnet_lite0(weights: str | Path | None = None, device: str = "c
         try:
             model.load_state_dict(state, strict=True)
         except RuntimeError as error:
-            raise CnosError(f"{path}: checkpoint does not fit efficientnet_lite0: {str(error).splitlines()[0]} "
+            raise CnosError(f"{path}: checkpoint does not fit efficientnet_lite0: "
                             f"{' '.join(str(error).split())[:400]}") from None
         weights_sha256 = sha256_file(path)
     return EfficientNetLite0Descriptor("efficientnet_lite0", model, model._fc.in_features, weights_sha256,
