@@ -124,10 +124,14 @@ def _read(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
         with safe_open(str(path), framework="pt", device="cpu") as handle:
             raw = handle.metadata() or {}
             tensors = {key: handle.get_tensor(key) for key in handle.keys()}
-        metadata = {key: json.loads(value) for key, value in raw.items()}
     except Exception as error:  # safetensors raises its own error types for corrupt headers
         raise CnosError(f"{path}: not a readable bank file ({str(error).splitlines()[0]})") from None
-    return tensors, metadata
+    if raw.get("format") != json.dumps(BANK_FORMAT):
+        raise CnosError(f"{path}: not an opencnos descriptor bank (no '{BANK_FORMAT}' metadata)")
+    try:
+        return tensors, {key: json.loads(value) for key, value in raw.items()}
+    except json.JSONDecodeError as error:
+        raise CnosError(f"{path}: bank metadata is corrupt ({error})") from None
 
 
 def load_bank(path: str | Path, expected_descriptor: str | Descriptor | None = None) -> Bank:
@@ -135,8 +139,6 @@ def load_bank(path: str | Path, expected_descriptor: str | Descriptor | None = N
     bank built with anything else. Corrupt or foreign files raise CnosError naming them."""
     path = Path(path)
     tensors, metadata = _read(path)
-    if metadata.get("format") != BANK_FORMAT:
-        raise CnosError(f"{path}: not an opencnos descriptor bank (no '{BANK_FORMAT}' metadata)")
     if metadata.get("version") != BANK_VERSION:
         raise CnosError(f"{path}: bank version {metadata.get('version')!r} is not supported "
                         f"(this runtime reads version {BANK_VERSION}); rebuild the bank")

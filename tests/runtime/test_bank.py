@@ -81,6 +81,9 @@ def test_corrupt_and_foreign_files(tmp_path):
     save_file({"descriptors": torch.zeros(1, 2, 3)}, foreign)
     with pytest.raises(CnosError, match=r"weights\.safetensors: not an opencnos descriptor bank"):
         load_bank(foreign)
+    save_file({"weight": torch.zeros(2)}, foreign, metadata={"format": "pt"})  # as timm / HF weights files
+    with pytest.raises(CnosError, match=r"weights\.safetensors: not an opencnos descriptor bank"):
+        load_bank(foreign)
     with pytest.raises(CnosError, match=r"absent\.safetensors: bank file not found"):
         load_bank(tmp_path / "absent.safetensors")
 
