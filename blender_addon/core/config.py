@@ -15,7 +15,7 @@ class OnboardConfig:
     """How templates are rendered. Defaults: 42 views as in CNOS, render settings tuned by benchmarks/onboarding.py."""
 
     views: int = 42
-    samples: int = 16
+    samples: int = 8
     resolution: int = 256
     units: str = "auto"
     lighting: str = "studio"
@@ -24,7 +24,7 @@ class OnboardConfig:
     depth: bool = True
     denoise: bool = True
     adaptive_threshold: float = 0.05
-    max_bounces: int = 3
+    max_bounces: int = 2
     fov_deg: float = 30.0
     margin: float = 1.02
 
