@@ -115,19 +115,26 @@ def _decode(channels: dict, layer: str, with_index: bool):
     return np.stack(combined[:3], axis=-1), combined[3], depth, index
 
 
+def _fill_from_neighbours(values: np.ndarray, missed: np.ndarray, reduce, empty) -> np.ndarray:
+    """Give `missed` pixels the reduce (np.min/np.max) of their 8-neighbours' values, twice; `empty` marks none."""
+    values = np.where(missed, empty, values)
+    h, w = values.shape
+    for _ in range(2):
+        if not missed.any():
+            break
+        padded = np.pad(values, 1, constant_values=empty)
+        neighbours = reduce([padded[dy:dy + h, dx:dx + w] for dy in range(3) for dx in range(3)], axis=0)
+        values = np.where(missed, neighbours, values)
+        missed = missed & (values == empty)
+    return values
+
+
 def _fill_missed_depth(depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Cycles takes depth from one sample: an edge pixel can be covered (alpha >= 0.5) with a missed depth.
     Give such pixels the nearest depth of a covered 8-neighbour; any left over become 0 (background)."""
     depth = np.where(depth < MISSED_DEPTH, depth, np.inf)
-    for _ in range(2):
-        missed = mask & ~np.isfinite(depth)
-        if not missed.any():
-            break
-        padded = np.pad(depth, 1, constant_values=np.inf)
-        h, w = depth.shape
-        neighbours = np.min([padded[dy:dy + h, dx:dx + w] for dy in range(3) for dx in range(3)], axis=0)
-        depth = np.where(missed, neighbours, depth)
-    return np.where(np.isfinite(depth), depth, 0.0)
+    filled = _fill_from_neighbours(depth, mask & np.isinf(depth), np.min, np.inf)
+    return np.where(np.isfinite(filled), filled, 0.0)
 
 
 def render_view(scene, cam_matrix_world, K, width: int, height: int, object_index: bool = False) -> RenderedView:
@@ -159,6 +166,7 @@ def render_view(scene, cam_matrix_world, K, width: int, height: int, object_inde
         rgb=linear_to_srgb_uint8(linear),
         alpha=alpha.astype(np.float32),
         depth_mm=depth_mm.astype(np.float32),
-        object_index=np.round(index).astype(np.int32) if object_index else None,
+        object_index=_fill_from_neighbours(np.round(index).astype(np.int32), mask & (np.round(index) == 0),
+                                           np.max, 0) if object_index else None,
     )
 
