@@ -18,6 +18,12 @@ def set_multilayer_exr_output(image_settings) -> None:
     image_settings.exr_codec = "NONE"
 
 
+def use_shader_nodes(idblock) -> None:
+    """Give a material or world its node tree (always there in 5.x, where use_nodes is deprecated)."""
+    if not BLENDER_5:
+        idblock.use_nodes = True
+
+
 def pass_channel(channels: dict, view_layer: str, pass_name: str, channel: str):
     """One channel of a multilayer EXR as read by exr.read_exr, e.g. ("ViewLayer", "Depth", "Z")."""
     return channels.get(f"{view_layer}.{pass_name}.{channel}")

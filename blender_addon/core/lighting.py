@@ -6,6 +6,8 @@ import bpy
 import numpy as np
 from mathutils import Euler
 
+from . import compat
+
 KEY_STRENGTH, FILL_STRENGTH, AMBIENT_STRENGTH = 2.0, 0.6, 0.15
 KEY_TILT = (math.radians(-25.0), math.radians(-30.0))
 FILL_TILT = (math.radians(15.0), math.radians(45.0))
@@ -25,7 +27,7 @@ def _sun(scene, camera, name: str, strength: float, tilt: tuple[float, float]):
 def setup_lighting(scene, camera) -> tuple:
     """Create the key and fill suns (children of the camera, so they follow every view) and the ambient world."""
     world = bpy.data.worlds.new("CNOS ambient")
-    world.use_nodes = True
+    compat.use_shader_nodes(world)
     background = next(node for node in world.node_tree.nodes if node.type == "BACKGROUND")
     background.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
     background.inputs["Strength"].default_value = AMBIENT_STRENGTH

@@ -5,6 +5,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 
+from . import compat
 from .errors import OnboardingError
 
 NEUTRAL_GREY = (0.6, 0.6, 0.6, 1.0)
@@ -13,7 +14,7 @@ ROUGHNESS = 0.6
 
 def _principled_material(name: str):
     material = bpy.data.materials.new(name)
-    material.use_nodes = True
+    compat.use_shader_nodes(material)
     bsdf = next(node for node in material.node_tree.nodes if node.type == "BSDF_PRINCIPLED")
     bsdf.inputs["Roughness"].default_value = ROUGHNESS
     return material, bsdf
