@@ -1,6 +1,5 @@
 """Model import: formats, units, materials, and the numpy EXR reader/writer against OpenEXR."""
 
-import bpy
 import numpy as np
 import OpenEXR
 import pytest
