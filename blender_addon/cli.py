@@ -72,10 +72,12 @@ def run(args) -> Path:
                     return finished.value
                 if bar is None:
                     bar = _progress_bar(step.total)
-                if bar is not None:
+                if bar is not None and step.done > bar.n:
                     bar.update(step.done - bar.n)
                     bar.set_postfix_str(step.message, refresh=True)
-                elif step.done == 0 or step.done == step.total:
+                elif bar is not None:
+                    bar.write(f"{PROG}: {step.message}", file=sys.stderr)
+                elif step.done in (0, step.total):
                     print(f"{PROG}: {step.done}/{step.total} {step.message}", file=sys.stderr)
     finally:
         steps.close()

@@ -147,6 +147,8 @@ def onboard_steps(models, out_dir, config: OnboardConfig | None = None, obj_ids=
     yield Progress(0, total, f"onboarding {len(models)} model(s) into {out_dir}")
     scene = create_render_scene(config)
     header = _header(config, scene["cnos_device"])
+    if config.device == "GPU" and scene["cnos_device"] != "GPU":
+        yield Progress(0, total, "no GPU found for Cycles: rendering on the CPU")
     if existing is not None:
         _check_compatible(existing, header, out_dir)
     tmp = None

@@ -17,7 +17,7 @@ from blender_addon.core.config import OnboardConfig
 from blender_addon.core.errors import OnboardingError
 from blender_addon.core.onboard import onboard, onboard_steps
 
-from pack_checks import load_view
+from pack_checks import iou, load_view, rasterise
 
 REPO = Path(__file__).resolve().parents[2]
 TINY = OnboardConfig(views=12, samples=1, resolution=48)
@@ -71,11 +71,22 @@ def test_manifest_and_files_agree(models, tmp_path):
     np.testing.assert_allclose(np.sort(box_mm.extents), [20.0, 30.0, 50.0], atol=1e-3)  # metres -> mm
 
 
-def test_a_pack_written_twice_is_identical(models, tmp_path):
-    first = snapshot(onboard(models[:1], tmp_path / "a", TINY))
-    second = snapshot(onboard(models[:1], tmp_path / "b", TINY))
+@pytest.mark.parametrize("lighting", ["studio", "random"])
+def test_a_pack_written_twice_is_identical(models, tmp_path, lighting):
+    config = OnboardConfig(views=12, samples=1, resolution=48, lighting=lighting)
+    first = snapshot(onboard(models[:1], tmp_path / "a", config))
+    second = snapshot(onboard(models[:1], tmp_path / "b", config))
     assert first.keys() == second.keys()
     assert [name for name in first if first[name] != second[name]] == []
+
+
+def test_random_lighting_depends_on_the_seed(models, tmp_path):
+    rgbs = []
+    for seed in (0, 1):
+        config = OnboardConfig(views=12, samples=1, resolution=48, lighting="random", seed=seed)
+        pack = onboard(models[:1], tmp_path / f"seed{seed}", config)
+        rgbs.append(np.stack([load_view(pack / "templates" / "000001", i)["rgb"] for i in range(12)]))
+    assert np.abs(rgbs[0].astype(int) - rgbs[1].astype(int)).mean() > 1.0
 
 
 def test_re_onboarding_replaces_only_that_object(models, tmp_path):
@@ -142,3 +153,18 @@ def test_kill_mid_render_keeps_the_previous_pack(models, tmp_path):
     assert not (partial / "pack.json").exists()  # nothing a reader would accept
     onboard(models[:1], pack, TINY, obj_ids=[1])  # the next run removes the dead run's leftovers
     assert leftovers(pack) == []
+
+
+def test_an_existing_scene_object_is_onboarded_in_world_coordinates_and_left_in_place(tmp_path):
+    bpy.ops.mesh.primitive_cone_add(radius1=0.03, depth=0.08, location=(0.5, -0.2, 0.1), rotation=(0.3, 0.2, 0.1))
+    cone = bpy.context.active_object
+    user_scene = bpy.context.scene
+    pack = onboard([cone], tmp_path / "pack", TINY, obj_ids=[6])
+    assert cone.name in user_scene.objects and cone.users_scene == (user_scene,)
+    local = np.array([v.co for v in cone.data.vertices])
+    world = (local @ np.asarray(cone.matrix_world)[:3, :3].T + np.asarray(cone.matrix_world)[:3, 3]) * 1000.0
+    model = trimesh.load(pack / "models" / "obj_000006.ply", process=False)
+    np.testing.assert_allclose(model.vertices, world, atol=1e-3)
+    for view_id in (0, 5):
+        view = load_view(pack / "templates" / "000006", view_id)
+        assert iou(rasterise(model, view["K"], view["R"], view["t"], view["mask"].shape), view["mask"]) >= 0.9
