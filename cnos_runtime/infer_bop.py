@@ -43,9 +43,13 @@ def run_on_dataset(segmenter, layout: bop_io.DatasetLayout, images: list[tuple[i
     return run
 
 
-def write_dataset_results(run: DatasetRun, out_dir: Path, method: str, layout: bop_io.DatasetLayout) -> Path:
-    """Write OUT_DIR/METHOD_DATASET-SPLIT.json (BOP results) and its .timings.json, atomically."""
-    path = Path(out_dir) / results_filename(method, layout.name, layout.split)
+def results_path(out_dir: Path, method: str, layout: bop_io.DatasetLayout) -> Path:
+    """OUT_DIR/METHOD_DATASET-SPLIT.json; a method name with '_' raises CnosError before any work is done."""
+    return Path(out_dir) / results_filename(method, layout.name, layout.split)
+
+
+def write_dataset_results(run: DatasetRun, path: Path) -> Path:
+    """Write the BOP results JSON and its .timings.json next to it, atomically."""
     write_results_atomic(path, run.entries)
     bop_io.save_json_atomic(path.with_suffix(".timings.json"), run.timings)
     return path

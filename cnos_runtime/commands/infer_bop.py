@@ -13,7 +13,7 @@ from ..bank import load_bank
 from ..bop_io import TARGETS_FILE, DatasetLayout, load_targets
 from ..config import AGGREGATIONS, SAM_MODEL_TYPES, MatchingConfig, SamConfig, SegmenterConfig
 from ..descriptors import build_descriptor
-from ..infer_bop import run_on_dataset, target_images, write_dataset_results
+from ..infer_bop import results_path, run_on_dataset, target_images, write_dataset_results
 from ..proposals import PROPOSERS, build_proposer
 from ..segmenter import Segmenter
 
@@ -39,6 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     layout = DatasetLayout(args.dataset, args.split)
+    out = results_path(args.out, args.method, layout)
     images = target_images(load_targets(layout.targets_path(args.targets)))
     bank = load_bank(args.bank)
     descriptor = build_descriptor(bank.metadata["descriptor"], weights=args.descriptor_weights, device=args.device)
@@ -50,6 +51,6 @@ def run(args: argparse.Namespace) -> int:
     matching = MatchingConfig(aggregation=args.aggregation, threshold=args.threshold)
     segmenter = Segmenter(bank, proposer=proposer, descriptor=descriptor, config=SegmenterConfig(matching=matching))
     result = run_on_dataset(segmenter, layout, images, pass_image_ids=args.proposals == "gt", vis_dir=args.vis)
-    path = write_dataset_results(result, args.out, args.method, layout)
-    print(f"{path}: {len(result.entries)} detections in {len(images)} target images")
+    write_dataset_results(result, out)
+    print(f"{out}: {len(result.entries)} detections in {len(images)} target images")
     return 0
