@@ -129,11 +129,11 @@ def _fill_from_neighbours(values: np.ndarray, missed: np.ndarray, reduce, empty)
     return values
 
 
-def _fill_missed_depth(depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
+def _fill_missed_depth(depth: np.ndarray, covered: np.ndarray) -> np.ndarray:
     """Cycles takes depth from one sample: an edge pixel can be covered (alpha >= 0.5) with a missed depth.
-    Give such pixels the nearest depth of a covered 8-neighbour; any left over become 0 (background)."""
+    Give such covered pixels the nearest depth of an 8-neighbour; any other miss becomes 0 (background)."""
     depth = np.where(depth < MISSED_DEPTH, depth, np.inf)
-    filled = _fill_from_neighbours(depth, mask & np.isinf(depth), np.min, np.inf)
+    filled = _fill_from_neighbours(depth, covered & np.isinf(depth), np.min, np.inf)
     return np.where(np.isfinite(filled), filled, 0.0)
 
 
@@ -142,7 +142,8 @@ def render_view(scene, cam_matrix_world, K, width: int, height: int, object_inde
 
     One Cycles render writes a multilayer EXR (Combined, Depth, Object Index) that is read back with numpy.
     fx != fy is rendered with square pixels at f = max(fx, fy) and resampled (nearest) to K's pixel grid.
-    Depth is in mm when the scene is in metres; background pixels (alpha < 0.5) get depth 0.
+    Depth is in mm when the scene is in metres; background pixels (alpha < 0.5) get depth 0. With a transparent
+    film, covered edge pixels whose single depth/index sample missed take a neighbour's value.
     """
     K = np.asarray(K, dtype=np.float64)
     cam = scene.camera
@@ -161,12 +162,14 @@ def render_view(scene, cam_matrix_world, K, width: int, height: int, object_inde
         linear, alpha, depth = linear[rows][:, cols], alpha[rows][:, cols], depth[rows][:, cols]
         index = index[rows][:, cols] if index is not None else None
     mask = alpha >= MASK_THRESHOLD
-    depth_mm = np.where(mask, _fill_missed_depth(depth, mask) * 1000.0 * scene.unit_settings.scale_length, 0.0)
+    # with a transparent film alpha tells covered pixels whose one depth/index sample missed: fill those
+    covered = mask if scene.render.film_transparent else np.zeros_like(mask)
+    depth_mm = np.where(mask, _fill_missed_depth(depth, covered) * 1000.0 * scene.unit_settings.scale_length, 0.0)
     return RenderedView(
         rgb=linear_to_srgb_uint8(linear),
         alpha=alpha.astype(np.float32),
         depth_mm=depth_mm.astype(np.float32),
-        object_index=_fill_from_neighbours(np.round(index).astype(np.int32), mask & (np.round(index) == 0),
+        object_index=_fill_from_neighbours(np.round(index).astype(np.int32), covered & (np.round(index) == 0),
                                            np.max, 0) if object_index else None,
     )
 
