@@ -1,5 +1,6 @@
 """Onboarding as a generator of Progress steps: import, render every view, write the pack atomically."""
 
+import contextlib
 import hashlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -128,6 +129,21 @@ def _remove_scene(scene) -> None:
         bpy.data.worlds.remove(world)
 
 
+@contextlib.contextmanager
+def _kept_selection():
+    """Importers and the icosphere operator change the selection: give the user's selection back afterwards."""
+    view_layer = bpy.context.view_layer
+    active = view_layer.objects.active
+    selected = [obj.name for obj in view_layer.objects if obj.select_get()]
+    try:
+        yield
+    finally:
+        for obj in view_layer.objects:
+            obj.select_set(obj.name in selected)
+        if active is not None and active.name in view_layer.objects:
+            view_layer.objects.active = active
+
+
 def onboard_steps(models, out_dir, config: OnboardConfig | None = None, obj_ids=None):
     """Generator: yields Progress after each step and returns the pack Path once it is written and renamed.
 
@@ -155,13 +171,15 @@ def onboard_steps(models, out_dir, config: OnboardConfig | None = None, obj_ids=
     try:
         tmp = pack.start_temporary(out_dir, existing, set(ids))
         lights = lighting.setup_lighting(scene, scene.camera)
-        directions = icosphere_viewpoints(config.subdivisions)
+        with _kept_selection():
+            directions = icosphere_viewpoints(config.subdivisions)
         kept = [entry for entry in (existing or {}).get("objects", []) if entry["obj_id"] not in ids]
         models_info = {k: v for k, v in pack.existing_models_info(tmp).items() if k not in ids}
         K = camera_maths.framing_intrinsics(config.resolution, config.fov_deg)
         done = 0
         for model, obj_id in zip(models, ids):
-            prepared = _prepare(model, config.units, scene)
+            with _kept_selection():
+                prepared = _prepare(model, config.units, scene)
             try:
                 yield Progress(done, total, f"obj {obj_id}: {prepared.note}")
                 vertices_mm, triangles, colours = _world_mesh_mm(prepared.obj, scene)

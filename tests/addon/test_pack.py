@@ -155,12 +155,17 @@ def test_kill_mid_render_keeps_the_previous_pack(models, tmp_path):
     assert leftovers(pack) == []
 
 
-def test_an_existing_scene_object_is_onboarded_in_world_coordinates_and_left_in_place(tmp_path):
+def test_an_existing_scene_object_is_onboarded_in_world_coordinates_and_left_in_place(models, tmp_path):
     bpy.ops.mesh.primitive_cone_add(radius1=0.03, depth=0.08, location=(0.5, -0.2, 0.1), rotation=(0.3, 0.2, 0.1))
     cone = bpy.context.active_object
     user_scene = bpy.context.scene
-    pack = onboard([cone], tmp_path / "pack", TINY, obj_ids=[6])
+    bpy.ops.mesh.primitive_cube_add(size=0.02)
+    cube = bpy.context.active_object
+    cone.select_set(True)
+    pack = onboard([cone, models[0]], tmp_path / "pack", TINY, obj_ids=[6, 7])
     assert cone.name in user_scene.objects and cone.users_scene == (user_scene,)
+    assert sorted(o.name for o in bpy.context.selected_objects) == sorted([cone.name, cube.name])
+    assert bpy.context.view_layer.objects.active == cube and len(bpy.data.objects) == 2
     local = np.array([v.co for v in cone.data.vertices])
     world = (local @ np.asarray(cone.matrix_world)[:3, :3].T + np.asarray(cone.matrix_world)[:3, 3]) * 1000.0
     model = trimesh.load(pack / "models" / "obj_000006.ply", process=False)
