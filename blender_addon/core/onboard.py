@@ -138,8 +138,10 @@ def _kept_selection():
     try:
         yield
     finally:
+        view_layer.update()
         for obj in view_layer.objects:
-            obj.select_set(obj.name in selected)
+            if obj is not None:
+                obj.select_set(obj.name in selected)
         if active is not None and active.name in view_layer.objects:
             view_layer.objects.active = active
 
