@@ -15,9 +15,7 @@ if [[ ! -f "$STAMP" || "$(cat "$STAMP")" != "$WANT" ]]; then
   echo "blender42_check: building $VENV with bpy==$BPY_VERSION"
   rm -rf "$VENV"
   "$PYTHON" -m venv "$VENV"
-  # Beyond the extras, the add-on tests read packs back with cnos_runtime.pack (opencv) and scipy.
-  if ! "$VENV/bin/python" -m pip install -e "$ROOT[blender,dev]" "bpy==$BPY_VERSION" \
-      "opencv-python-headless>=4.8,<4.12" scipy >"$VENV/pip.log" 2>&1; then
+  if ! "$VENV/bin/python" -m pip install -e "$ROOT[blender,dev]" "bpy==$BPY_VERSION" >"$VENV/pip.log" 2>&1; then
     cat "$VENV/pip.log" >&2
     echo "blender42_check: pip install failed (log above)" >&2
     exit 1
