@@ -149,8 +149,9 @@ def memory_figures(descriptor_name: str) -> None:
               f"{row['masks_mb']:5.1f} MB), peak {row['peak_mb']:7.1f} MB, "
               f"growth during segment {row['peak_mb'] - row['rss_before_mb']:6.1f} MB")
     ratio = rows[1]["peak_mb"] / rows[0]["peak_mb"]
-    growth = [row["peak_mb"] - row["rss_before_mb"] for row in rows]
-    print(f"peak ratio 500 / 50: {ratio:.3f} (target <= 1.10); growth ratio {growth[1] / max(growth[0], 1e-6):.2f}")
+    without_masks = [row["peak_mb"] - row["masks_mb"] for row in rows]
+    print(f"peak ratio 500 / 50: {ratio:.3f} with the proposal masks, "
+          f"{without_masks[1] / without_masks[0]:.3f} without them (target <= 1.10)")
 
 
 def main() -> int:

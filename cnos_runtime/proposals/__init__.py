@@ -49,6 +49,13 @@ class Proposals:
         return cls(masks, boxes_from_masks(masks), scores).select(masks.flatten(1).any(dim=1))
 
 
+def mask_areas(masks: torch.Tensor, chunk: int = 16) -> torch.Tensor:
+    """Pixel count per bool mask [N], `chunk` masks at a time (torch counts bools through an int64 copy)."""
+    if len(masks) == 0:
+        return torch.zeros(0, dtype=torch.int64)
+    return torch.cat([part.flatten(1).sum(dim=1) for part in masks.split(chunk)])
+
+
 def boxes_from_masks(masks: torch.Tensor) -> torch.Tensor:
     """Tight xyxy boxes [N, 4] of non-empty bool masks, max exclusive (so width = x2 - x1 pixels)."""
     if len(masks) == 0:

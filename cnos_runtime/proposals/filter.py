@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ..config import ProposalFilterConfig
-from . import Proposals
+from . import Proposals, mask_areas
 
 
 def filter_proposals(proposals: Proposals, config: ProposalFilterConfig = ProposalFilterConfig()) -> Proposals:
@@ -14,6 +14,6 @@ def filter_proposals(proposals: Proposals, config: ProposalFilterConfig = Propos
     widths = proposals.boxes[:, 2] - proposals.boxes[:, 0]
     heights = proposals.boxes[:, 3] - proposals.boxes[:, 1]
     box_fraction = widths * heights / image_area
-    mask_fraction = proposals.masks.flatten(1).sum(dim=1) / image_area
+    mask_fraction = mask_areas(proposals.masks) / image_area
     keep = (box_fraction > config.min_box_side_fraction**2) & (mask_fraction > config.min_mask_area_fraction)
     return proposals.select(keep)
