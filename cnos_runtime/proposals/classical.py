@@ -124,19 +124,19 @@ def _sorted_by_label(values: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray
 
 def deduplicate(masks: np.ndarray, scores: np.ndarray, iou: float, limit: int) -> np.ndarray:
     """Indices of masks [N, h, w] kept greedily by score, dropping any whose IoU with a kept one reaches `iou`."""
-    order = np.argsort(-scores, kind="stable")
     grid = torch.from_numpy(masks.reshape(len(masks), -1)).float()
-    areas = grid.sum(dim=1)
+    intersections = grid @ grid.T
+    areas = intersections.diagonal()
+    ious = (intersections / (areas[:, None] + areas[None, :] - intersections).clamp(min=1)).numpy()
+    suppressed = np.zeros(len(masks), dtype=bool)
     kept: list[int] = []
-    for index in order:
-        if kept:
-            intersections = grid[kept] @ grid[index]
-            ious = intersections / (areas[kept] + areas[index] - intersections).clamp(min=1)
-            if bool((ious >= iou).any()):
-                continue
+    for index in np.argsort(-scores, kind="stable"):
+        if suppressed[index]:
+            continue
         kept.append(int(index))
         if len(kept) == limit:
             break
+        suppressed |= ious[index] >= iou
     return np.asarray(kept, dtype=np.int64)
 
 
