@@ -15,7 +15,7 @@ class OnboardConfig:
     """How templates are rendered. Defaults: 42 views as in CNOS, render settings tuned by benchmarks/onboarding.py."""
 
     views: int = 42
-    samples: int = 8
+    samples: int = 4
     resolution: int = 256
     units: str = "auto"
     lighting: str = "studio"
