@@ -164,13 +164,13 @@ def onboard_steps(models, out_dir, config: OnboardConfig | None = None, obj_ids=
     total = len(models) * config.views
     yield Progress(0, total, f"onboarding {len(models)} model(s) into {out_dir}")
     scene = create_render_scene(config)
-    header = _header(config, scene["cnos_device"])
-    if config.device == "GPU" and scene["cnos_device"] != "GPU":
-        yield Progress(0, total, "no GPU found for Cycles: rendering on the CPU")
-    if existing is not None:
-        _check_compatible(existing, header, out_dir)
     tmp = None
     try:
+        header = _header(config, scene["cnos_device"])
+        if existing is not None:
+            _check_compatible(existing, header, out_dir)
+        if config.device == "GPU" and scene["cnos_device"] != "GPU":
+            yield Progress(0, total, "no GPU found for Cycles: rendering on the CPU")
         tmp = pack.start_temporary(out_dir, existing, set(ids))
         lights = lighting.setup_lighting(scene, scene.camera)
         with _kept_selection():
@@ -223,10 +223,13 @@ def onboard_steps(models, out_dir, config: OnboardConfig | None = None, obj_ids=
 def onboard(models, out_dir, config: OnboardConfig | None = None, obj_ids=None, progress=None) -> Path:
     """Run onboard_steps to the end, calling progress(Progress) after each step; returns the pack path."""
     steps = onboard_steps(models, out_dir, config, obj_ids)
-    while True:
-        try:
-            step = next(steps)
-        except StopIteration as finished:
-            return finished.value
-        if progress is not None:
-            progress(step)
+    try:
+        while True:
+            try:
+                step = next(steps)
+            except StopIteration as finished:
+                return finished.value
+            if progress is not None:
+                progress(step)
+    finally:
+        steps.close()

@@ -173,3 +173,14 @@ def test_an_existing_scene_object_is_onboarded_in_world_coordinates_and_left_in_
     for view_id in (0, 5):
         view = load_view(pack / "templates" / "000006", view_id)
         assert iou(rasterise(model, view["K"], view["R"], view["t"], view["mask"].shape), view["mask"]) >= 0.9
+
+
+def test_a_failing_progress_callback_stops_cleanly(models, tmp_path):
+    def stop_after_three(step):
+        if step.done == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        onboard(models[:1], tmp_path / "pack", TINY, progress=stop_after_three)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["box.stl", "cone.ply"]
+    assert [s.name for s in bpy.data.scenes if s.name.startswith("CNOS")] == []
