@@ -1,5 +1,6 @@
 """Model import: formats, units, materials, and the numpy EXR reader/writer against OpenEXR."""
 
+import bpy
 import numpy as np
 import OpenEXR
 import pytest
@@ -80,3 +81,30 @@ def test_exr_writer_is_read_by_openexr_and_the_reader_matches_openexr(tmp_path):
     channels = read_exr(tmp_path / "multi.exr")
     np.testing.assert_array_equal(channels["ViewLayer.Combined.A"], rgba[..., 3])
     np.testing.assert_array_equal(channels["ViewLayer.Depth.Z"], z)
+
+
+def test_gltf_scene_with_several_meshes_becomes_one_object_in_place(tmp_path):
+    scene = trimesh.Scene()
+    scene.add_geometry(trimesh.creation.box((0.02, 0.02, 0.02)), transform=trimesh.transformations.translation_matrix(
+        (0.1, 0.0, 0.0)))
+    scene.add_geometry(trimesh.creation.box((0.02, 0.02, 0.02)), transform=trimesh.transformations.translation_matrix(
+        (-0.1, 0.0, 0.0)))
+    scene.export(tmp_path / "two.glb")
+    obj = import_model(tmp_path / "two.glb")
+    assert [o.name for o in bpy.data.objects] == [obj.name]
+    vertices = mesh_vertices(obj)
+    np.testing.assert_allclose(vertices.min(axis=0), [-0.11, -0.01, -0.01], atol=1e-6)
+    np.testing.assert_allclose(vertices.max(axis=0), [0.11, 0.01, 0.01], atol=1e-6)
+
+
+def test_obj_texture_from_its_mtl_is_kept(tmp_path):
+    from PIL import Image
+
+    Image.fromarray(np.full((8, 8, 3), (10, 200, 30), np.uint8)).save(tmp_path / "green.png")
+    trimesh.creation.box((0.05, 0.05, 0.05)).export(tmp_path / "box.obj")
+    (tmp_path / "box.mtl").write_text("newmtl skin\nKd 1 1 1\nmap_Kd green.png\n")
+    text = (tmp_path / "box.obj").read_text()
+    (tmp_path / "box.obj").write_text("mtllib box.mtl\nusemtl skin\n" + text)
+    obj = import_model(tmp_path / "box.obj")
+    source = _base_color_source(obj)
+    assert source.type == "TEX_IMAGE" and tuple(source.image.size) == (8, 8)

@@ -12,6 +12,7 @@ import bpy
 import numpy as np
 import pytest
 import trimesh
+from PIL import Image
 
 from blender_addon.core.config import OnboardConfig
 from blender_addon.core.errors import OnboardingError
@@ -58,7 +59,9 @@ def test_manifest_and_files_agree(models, tmp_path):
             assert sorted(p.name for p in (folder / kind).iterdir()) == [f"{i:06d}.{suffix}" for i in range(12)]
         for name in ("scene_camera.json", "scene_gt.json", "scene_gt_info.json"):
             assert sorted(json.loads((folder / name).read_text()), key=int) == [str(i) for i in range(12)]
-        assert (folder / "contact_sheet.png").is_file()
+        sheet = np.asarray(Image.open(folder / "contact_sheet.png"))
+        assert sheet.shape == (3 * 48, 4 * 48, 3)  # 12 views in ceil(sqrt(12)) = 4 columns, full size at 48 px
+        np.testing.assert_array_equal(sheet[:48, 48:96], load_view(folder, 1)["rgb"])
         model = trimesh.load(pack / entry["model"], process=False)
         assert entry["diameter_mm"] == pytest.approx(models_info[str(entry["obj_id"])]["diameter"])
         extents = model.vertices.max(axis=0) - model.vertices.min(axis=0)
