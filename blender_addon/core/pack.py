@@ -42,6 +42,7 @@ def read_manifest(pack: Path) -> dict:
 def check_output(out_dir: Path) -> dict | None:
     """The existing pack's manifest, None for a new pack; OnboardingError when writing there would damage something:
     a path inside an existing pack, or an existing non-empty folder that is not a pack."""
+    remove_stale_temporaries(out_dir)
     for parent in out_dir.resolve().parents:
         if (parent / MANIFEST).is_file():
             raise OnboardingError(f"{out_dir}: is inside the template pack {parent}; choose a folder outside it")
@@ -74,7 +75,11 @@ def start_temporary(out_dir: Path, keep_from: dict | None, replaced_ids: set[int
 
 
 def remove_stale_temporaries(out_dir: Path) -> None:
-    """Delete temporary siblings left by runs that were killed (their process no longer exists)."""
+    """Clean up after runs that were killed: put back a previous pack whose commit was interrupted between its
+    two renames, and delete temporary siblings whose process no longer exists."""
+    previous = sorted(out_dir.parent.glob(f".{out_dir.name}.previous-*"))
+    if previous and not out_dir.exists():
+        os.rename(previous[0], out_dir)
     for stale in out_dir.parent.glob(f".{out_dir.name}.partial-*"):
         pid = stale.name.rsplit("partial-", 1)[1].split("-")[0]
         if pid.isdigit() and not _process_alive(int(pid)):

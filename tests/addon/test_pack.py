@@ -187,3 +187,16 @@ def test_a_failing_progress_callback_stops_cleanly(models, tmp_path):
         onboard(models[:1], tmp_path / "pack", TINY, progress=stop_after_three)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["box.stl", "cone.ply"]
     assert [s.name for s in bpy.data.scenes if s.name.startswith("CNOS")] == []
+
+
+def test_a_commit_killed_between_its_renames_is_recovered(models, tmp_path):
+    pack = onboard(models[:1], tmp_path / "pack", TINY)
+    before = snapshot(pack)
+    pack.rename(tmp_path / ".pack.previous-0000")  # the state after the first rename of a commit
+    (tmp_path / ".pack.partial-999999999-0000").mkdir()  # and the finished folder of a dead process
+    onboard(models[1:], pack, TINY, obj_ids=[2])
+    after = snapshot(pack)
+    assert {k: v for k, v in after.items() if k.startswith("templates/000001/")} == \
+        {k: v for k, v in before.items() if k.startswith("templates/000001/")}
+    assert [e["obj_id"] for e in json.loads(after["pack.json"])["objects"]] == [1, 2]
+    assert leftovers(pack) == []
