@@ -40,7 +40,7 @@ def enable_gpu() -> str | None:
             prefs.compute_device_type = backend
         except TypeError:
             continue
-        prefs.refresh_devices() if hasattr(prefs, "refresh_devices") else prefs.get_devices()
+        prefs.refresh_devices()
         gpus = [device for device in prefs.devices if device.type == backend]
         if gpus:
             for device in prefs.devices:
