@@ -83,6 +83,8 @@ def test_textured_hope_model_renders_its_label_colours(shared_real, tmp_path):
     red = (pixels[:, 0] > 120) & (pixels[:, 0] > pixels[:, 2] + 50)
     yellow = (pixels[:, 0] > 100) & (pixels[:, 1] > 80) & (pixels[:, 2] < pixels[:, 1] - 40)
     assert red.mean() > 0.01 and yellow.mean() > 0.002  # the label's red and yellow print
+    colours = load_model(pack, 1).visual.vertex_colors[:, :3].astype(float)  # texture sampled into the copy
+    assert colours.std(axis=0).min() > 10
 
 
 def test_render_view_with_fx_not_fy_off_centre_principal_point_and_object_index(shared_real):
