@@ -116,7 +116,7 @@ def test_sam_never_unpickles_code(tmp_path):
 
     marker = tmp_path / "pwned"
     checkpoint = tmp_path / "sam_vit_b.pth"
-    checkpoint.write_bytes(pickle.dumps({"image_encoder.pos_embed": Exploit(marker)}))
+    checkpoint.write_bytes(pickle.dumps({"image_encoder.pos_embed": Exploit(marker)}, protocol=2))
     with pytest.raises(CnosError, match="sam_vit_b.pth"):
         build_proposer("sam", weights=checkpoint, config=SamConfig(model_type="vit_b"))
     assert not marker.exists()
