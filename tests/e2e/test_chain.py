@@ -74,9 +74,10 @@ def _infer_and_eval(dataset: Path, bank: Path, proposals: str, out: Path) -> dic
 def test_gt_proposals_match_the_right_objects(tabletop, bank, workdir):
     """With oracle masks only the matching stage is measured.
 
-    Measured here: AP 0.97 (every object 1.0 but the two identical cans, which share one label and so only
-    lose AP through ranking against each other's score). The floor 0.6 leaves room for render noise and
-    still fails if matching picked labels at random (6 objects: about 1/6 of the masks right, AP < 0.2).
+    Measured with these settings (2 images, 12-view 96 px templates, efficientnet_lite0): AP 0.96, every
+    object 1.0 except the cans (obj 1, two instances, 0.75: another object's mask outranks one can). Labels
+    picked at random among the 6 objects would get about 1 mask in 6 right (AP < 0.2); the floor 0.6 fails
+    for that and for a broken pose/mask/label chain, and leaves room for render-noise changes.
     """
     scores = _infer_and_eval(tabletop, bank, "gt", workdir / "gt")
     assert scores["AP"] >= 0.6, scores
@@ -84,7 +85,10 @@ def test_gt_proposals_match_the_right_objects(tabletop, bank, workdir):
 
 
 def test_classical_proposals_find_objects(tabletop, bank, workdir):
-    """The weight-free proposer is weak (over- and under-segmentation) but must find some objects."""
+    """The weight-free proposer is weak (over- and under-segmentation) but must find objects.
+
+    Measured with these settings: AP 0.21 (AP per object 0.0 to 0.63).
+    """
     scores = _infer_and_eval(tabletop, bank, "classical", workdir / "classical")
     assert scores["AP"] > 0.0, scores
 
