@@ -1,4 +1,4 @@
-"""Helpers for the add-on tests: read a template pack with runtime-side libraries and project its models."""
+"""Helpers for the add-on tests: read a template pack with runtime-side libraries and check it against its models."""
 
 import json
 from pathlib import Path
@@ -8,6 +8,7 @@ import numpy as np
 import OpenEXR
 import trimesh
 from PIL import Image
+from raster import project
 from scipy.spatial import cKDTree
 
 
@@ -33,13 +34,6 @@ def load_model(pack: Path, obj_id: int) -> trimesh.Trimesh:
     return trimesh.load(pack / "models" / f"obj_{obj_id:06d}.ply", process=False)
 
 
-def project(vertices, K, R, t) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel coordinates [N, 2] and depths [N] of model points under x ~ K (R X + t)."""
-    cam = vertices @ R.T + t
-    uv = cam @ K.T
-    return uv[:, :2] / uv[:, 2:3], cam[:, 2]
-
-
 def rasterise(mesh: trimesh.Trimesh, K, R, t, shape, supersample: int = 4) -> np.ndarray:
     """Silhouette of the projected triangles (bool HxW, pixel centres at integer coordinates): pixels that the
     triangles cover by at least half, measured on a supersample x supersample grid of sub-pixels."""
@@ -53,10 +47,6 @@ def rasterise(mesh: trimesh.Trimesh, K, R, t, shape, supersample: int = 4) -> np
         cv2.fillConvexPoly(image, triangle, 1, lineType=cv2.LINE_8, shift=shift)
     coverage = image.reshape(height, supersample, width, supersample).mean(axis=(1, 3))
     return coverage >= 0.5
-
-
-def iou(a: np.ndarray, b: np.ndarray) -> float:
-    return float((a & b).sum() / max((a | b).sum(), 1))
 
 
 def surface_tree(mesh: trimesh.Trimesh, samples: int = 200_000) -> cKDTree:

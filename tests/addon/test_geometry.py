@@ -14,7 +14,8 @@ from blender_addon.core.onboard import onboard
 from blender_addon.core.render import create_render_scene, render_view
 from blender_addon.core.viewpoints import look_at
 
-from pack_checks import iou, load_model, load_view, rasterise, surface_distances, surface_tree, vertex_depth_bound
+from pack_checks import load_model, load_view, rasterise, surface_distances, surface_tree, vertex_depth_bound
+from raster import iou
 
 CONFIG = OnboardConfig(views=12, samples=4, resolution=128)
 

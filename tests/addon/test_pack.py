@@ -18,7 +18,8 @@ from blender_addon.core.config import OnboardConfig
 from blender_addon.core.errors import OnboardingError
 from blender_addon.core.onboard import onboard, onboard_steps
 
-from pack_checks import iou, load_view, rasterise
+from pack_checks import load_view, rasterise
+from raster import iou
 
 REPO = Path(__file__).resolve().parents[2]
 TINY = OnboardConfig(views=12, samples=1, resolution=48)
