@@ -15,7 +15,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from blender_addon.cli import _quiet_stdout  # noqa: E402
+from blender_addon.terminal import quiet_stdout  # noqa: E402
 from blender_addon.core.config import OnboardConfig  # noqa: E402
 from blender_addon.core.onboard import onboard_steps  # noqa: E402
 
@@ -28,7 +28,7 @@ def time_object(model: Path, config: OnboardConfig, out: Path) -> tuple[float, f
     view_times, start, cpu_start = [], time.perf_counter(), time.process_time()
     last = start
     steps = onboard_steps([model], out, config)
-    with _quiet_stdout():
+    with quiet_stdout():
         for step in steps:
             now = time.perf_counter()
             if step.message.startswith("obj") and "view" in step.message:

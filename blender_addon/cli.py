@@ -1,8 +1,6 @@
 """cnos-onboard: render template packs from CAD models, headless (bpy module or `blender -b -P cli.py -- ...`)."""
 
 import argparse
-import contextlib
-import os
 import sys
 from pathlib import Path
 
@@ -12,6 +10,7 @@ if not __package__:  # run by `blender -b -P blender_addon/cli.py`: make the pac
 
 from .core.config import DEVICES, LIGHTINGS, UNITS, VIEW_COUNTS, OnboardConfig  # noqa: E402
 from .core.errors import OnboardingError  # noqa: E402
+from .terminal import command_line_args, run_with_progress_bar  # noqa: E402
 
 PROG = "cnos-onboard"
 
@@ -33,66 +32,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-@contextlib.contextmanager
-def _quiet_stdout():
-    """Blender prints a line per render on stdout (fd 1): hide it while the progress bar runs on stderr."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    with open(os.devnull, "wb") as null:
-        os.dup2(null.fileno(), 1)
-    try:
-        yield
-    finally:
-        sys.stdout.flush()
-        os.dup2(saved, 1)
-        os.close(saved)
-
-
-def _progress_bar(total: int):
-    try:
-        from tqdm import tqdm
-    except ImportError:  # Blender's own Python has no tqdm
-        return None
-    return tqdm(total=total, unit="view", file=sys.stderr, dynamic_ncols=True)
-
-
 def run(args) -> Path:
     from .core.onboard import onboard_steps
 
     config = OnboardConfig(views=args.views, samples=args.samples, resolution=args.resolution, units=args.units,
                            lighting=args.lighting, seed=args.seed, device=args.device, depth=not args.no_depth)
-    steps = onboard_steps(args.models, args.out, config, obj_ids=args.obj_ids)
-    bar = None
-    try:
-        with _quiet_stdout():
-            while True:
-                try:
-                    step = next(steps)
-                except StopIteration as finished:
-                    return finished.value
-                if bar is None:
-                    bar = _progress_bar(step.total)
-                if bar is not None and step.done > bar.n:
-                    bar.update(step.done - bar.n)
-                    bar.set_postfix_str(step.message, refresh=True)
-                elif bar is not None:
-                    bar.write(f"{PROG}: {step.message}", file=sys.stderr)
-                elif step.done in (0, step.total):
-                    print(f"{PROG}: {step.done}/{step.total} {step.message}", file=sys.stderr)
-    finally:
-        steps.close()
-        if bar is not None:
-            bar.close()
-
-
-def _argv(argv):
-    if argv is not None:
-        return argv
-    return sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+    return run_with_progress_bar(onboard_steps(args.models, args.out, config, obj_ids=args.obj_ids), PROG, "view")
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(_argv(argv))
+    args = build_parser().parse_args(command_line_args(argv))
     try:
         pack = run(args)
     except (OnboardingError, ValueError) as error:

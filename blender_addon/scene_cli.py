@@ -14,8 +14,8 @@ if not __package__:  # run by `blender -b -P blender_addon/scene_cli.py`: make t
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     __package__ = "blender_addon"
 
-from .cli import _argv, _quiet_stdout  # noqa: E402  (the onboarding CLI's argv and stdout handling)
 from .core.errors import OnboardingError  # noqa: E402
+from .terminal import command_line_args, run_with_progress_bar  # noqa: E402
 
 PROG = "cnos-render-scene"
 
@@ -30,42 +30,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _progress_bar(total: int):
-    try:
-        from tqdm import tqdm
-    except ImportError:  # Blender's own Python has no tqdm
-        return None
-    return tqdm(total=total, unit="image", file=sys.stderr, dynamic_ncols=True)
-
-
 def run(args) -> tuple[Path, object]:
     """Render the dataset with a progress bar; returns its path and the spec used."""
     from .core.scene_render import render_scene_steps
     from .core.scene_spec import load_scene_spec
 
     spec = load_scene_spec(args.spec).with_overrides(images=args.images, samples=args.samples, seed=args.seed)
-    steps = render_scene_steps(spec, args.out)
-    bar = _progress_bar(spec.render.images)
-    try:
-        with _quiet_stdout():
-            while True:
-                try:
-                    step = next(steps)
-                except StopIteration as finished:
-                    return finished.value, spec
-                if bar is not None:
-                    bar.update(step.done - bar.n)
-                    bar.set_postfix_str(step.message, refresh=True)
-                else:
-                    print(f"{PROG}: {step.done}/{step.total} {step.message}", file=sys.stderr)
-    finally:
-        steps.close()
-        if bar is not None:
-            bar.close()
+    return run_with_progress_bar(render_scene_steps(spec, args.out), PROG, "image"), spec
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(_argv(argv))
+    args = build_parser().parse_args(command_line_args(argv))
     try:
         out, spec = run(args)
     except OnboardingError as error:

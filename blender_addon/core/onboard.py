@@ -17,19 +17,11 @@ from .errors import OnboardingError
 from .materials import vertex_colors_uint8
 from .model_import import check_model_file, import_model
 from .render import create_render_scene, render_view
+from .steps import Progress, run_steps
 from .viewpoints import icosphere_viewpoints, look_at
 
 TOOL = "opencnos blender add-on"
 TOOL_VERSION = "0.1.0"
-
-
-@dataclass
-class Progress:
-    """Views done out of total, and what is happening."""
-
-    done: int
-    total: int
-    message: str
 
 
 @dataclass
@@ -222,14 +214,4 @@ def onboard_steps(models, out_dir, config: OnboardConfig | None = None, obj_ids=
 
 def onboard(models, out_dir, config: OnboardConfig | None = None, obj_ids=None, progress=None) -> Path:
     """Run onboard_steps to the end, calling progress(Progress) after each step; returns the pack path."""
-    steps = onboard_steps(models, out_dir, config, obj_ids)
-    try:
-        while True:
-            try:
-                step = next(steps)
-            except StopIteration as finished:
-                return finished.value
-            if progress is not None:
-                progress(step)
-    finally:
-        steps.close()
+    return run_steps(onboard_steps(models, out_dir, config, obj_ids), progress)

@@ -19,7 +19,7 @@ from mathutils import Matrix
 from . import pack
 from .camera import cv_world_to_camera
 from .errors import OnboardingError
-from .onboard import Progress
+from .steps import Progress, run_steps
 from .placement import Pose, place_on_table, sample_camera, sample_lights
 from .render import render_view
 from .scene_build import BuiltScene, Instance, build_scene, remove_scene
@@ -155,11 +155,4 @@ def render_scene_steps(spec: SceneSpec, out_dir) -> Generator[Progress, None, Pa
 
 def render_scene(spec: SceneSpec, out_dir, progress=None) -> Path:
     """Drive render_scene_steps to the end; `progress(Progress)` is called after each step if given."""
-    steps = render_scene_steps(spec, out_dir)
-    while True:
-        try:
-            step = next(steps)
-        except StopIteration as stop:
-            return stop.value
-        if progress is not None:
-            progress(step)
+    return run_steps(render_scene_steps(spec, out_dir), progress)
