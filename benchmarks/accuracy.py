@@ -1,0 +1,132 @@
+"""The paper's ablation on data made here: AP for descriptors x proposals x view aggregations.
+
+Renders the held-out tabletop scene (`scenes/heldout.toml`: objects and a seed that no test uses), onboards its
+objects with the add-on's defaults, and evaluates like bop_toolkit. Proposals and their descriptors are computed
+once per image and reused for every aggregation, so the table isolates each factor.
+
+Usage: python benchmarks/accuracy.py [--work DIR] [--images 12] [--views 42]
+`dinov2_vits14` runs with random weights (no download here): it is a control that shows what the trained
+descriptor contributes, not DINOv2's accuracy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+import bpy  # noqa: E402
+import torch  # noqa: E402
+
+from blender_addon.terminal import quiet_stdout  # noqa: E402
+from blender_addon.core.config import OnboardConfig  # noqa: E402
+from blender_addon.core.onboard import onboard  # noqa: E402
+from blender_addon.core.scene_render import render_scene  # noqa: E402
+from blender_addon.core.scene_spec import load_scene_spec  # noqa: E402
+from cnos_runtime import bop_io  # noqa: E402
+from cnos_runtime.bank import build_bank  # noqa: E402
+from cnos_runtime.config import AGGREGATIONS, MatchingConfig, SegmenterConfig  # noqa: E402
+from cnos_runtime.descriptors import RANDOM_WEIGHTS, build_descriptor  # noqa: E402
+from cnos_runtime.evaluation import evaluate  # noqa: E402
+from cnos_runtime.images import load_rgb  # noqa: E402
+from cnos_runtime.infer_bop import target_images  # noqa: E402
+from cnos_runtime.matching import match  # noqa: E402
+from cnos_runtime.proposals import build_proposer  # noqa: E402
+from cnos_runtime.proposals.filter import filter_proposals  # noqa: E402
+from cnos_runtime.results import detection_entries, write_results_atomic  # noqa: E402
+from cnos_runtime.segmenter import Detections, Segmenter  # noqa: E402
+
+DESCRIPTORS = {"efficientnet_lite0": None, "dinov2_vits14 (random)": RANDOM_WEIGHTS}
+PROPOSERS = ("gt", "classical")
+
+
+def prepare_data(work: Path, images: int, views: int, samples: int) -> tuple[Path, Path]:
+    """Render the held-out scene and onboard its objects (reused when already in WORK)."""
+    spec = load_scene_spec(REPO / "scenes" / "heldout.toml").with_overrides(images=images, samples=samples)
+    dataset, pack = work / "heldout", work / "pack"
+    with quiet_stdout():
+        if not dataset.exists():
+            bpy.ops.wm.read_factory_settings(use_empty=True)
+            render_scene(spec, dataset)
+        if not pack.exists():
+            bpy.ops.wm.read_factory_settings(use_empty=True)
+            onboard([obj.model for obj in spec.objects], pack, OnboardConfig(views=views),
+                    obj_ids=[obj.obj_id for obj in spec.objects])
+    return dataset, pack
+
+
+def describe_proposals(segmenter: Segmenter, layout, proposer_name: str, proposer, images) -> list:
+    """Per image: (scene_id, im_id, filtered proposals, their descriptors, proposal + descriptor seconds)."""
+    described = []
+    for scene_id, im_id in images:
+        image = load_rgb(layout.rgb_path(scene_id, im_id))
+        context = {"scene_id": scene_id, "image_id": im_id} if proposer_name == "gt" else {}
+        start = time.perf_counter()
+        proposals = filter_proposals(proposer(image, **context), segmenter.config.proposal_filter)
+        query = segmenter.describe(image, proposals.masks)
+        described.append((scene_id, im_id, proposals, query, time.perf_counter() - start))
+    return described
+
+
+def evaluate_aggregation(described, bank, aggregation: str, layout, results_path: Path) -> float:
+    """Match every image's proposals with one aggregation, write BOP results, return the segmentation AP."""
+    config = MatchingConfig(aggregation=aggregation)
+    obj_ids = torch.as_tensor(bank.obj_ids)
+    entries = []
+    for scene_id, im_id, proposals, query, seconds in described:
+        result = match(query, bank.descriptors, proposals.boxes, config)
+        kept = result.proposal_index
+        detections = Detections(proposals.masks[kept], proposals.boxes[kept], obj_ids[result.obj_index],
+                                result.score.float(), {"proposals": seconds})
+        entries += detection_entries(detections, scene_id, im_id)
+    if not entries:
+        return 0.0
+    write_results_atomic(results_path, entries)
+    return evaluate(results_path, layout.root, layout.split).stats["AP"]
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--work", type=Path, help="folder for the rendered data (default: a temporary one)")
+    parser.add_argument("--images", type=int, default=12)
+    parser.add_argument("--views", type=int, default=42)
+    parser.add_argument("--samples", type=int, default=32)
+    args = parser.parse_args()
+    work = args.work or Path(tempfile.mkdtemp(prefix="cnos_accuracy_"))
+    work.mkdir(parents=True, exist_ok=True)
+    dataset, pack = prepare_data(work, args.images, args.views, args.samples)
+    layout = bop_io.DatasetLayout(dataset, "test")
+    images = target_images(bop_io.load_targets(layout.targets_path()))
+    print(f"held-out set: {len(images)} images, pack {pack} ({args.views} views), work folder {work}")
+
+    proposers = {name: build_proposer(name, config=layout if name == "gt" else None) for name in PROPOSERS}
+    rows = []
+    for descriptor_name, weights in DESCRIPTORS.items():
+        descriptor = build_descriptor(descriptor_name.split()[0], weights=weights)
+        bank = build_bank(pack, descriptor, progress=False)
+        segmenter = Segmenter(bank, proposer=None, descriptor=descriptor, config=SegmenterConfig())
+        for proposer_name, proposer in proposers.items():
+            described = describe_proposals(segmenter, layout, proposer_name, proposer, images)
+            seconds = sorted(item[-1] for item in described)[len(described) // 2]
+            aps = [evaluate_aggregation(described, bank, aggregation, layout,
+                                        work / f"bench-{aggregation.replace('_', '')}_heldout-test.json")
+                   for aggregation in AGGREGATIONS]
+            rows.append((descriptor_name, proposer_name, aps, seconds))
+
+    print(f"\nsegmentation AP (COCO 0.50:0.95, bop_toolkit rules), {len(images)} held-out images")
+    header = f"| descriptor | proposals | {' | '.join(AGGREGATIONS)} | median s/image (proposals+descriptors) |"
+    print(header)
+    print("|" + " --- |" * (header.count("|") - 1))
+    for descriptor_name, proposer_name, aps, seconds in rows:
+        print(f"| {descriptor_name} | {proposer_name} | " + " | ".join(f"{ap:.3f}" for ap in aps) + f" | {seconds:.2f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
