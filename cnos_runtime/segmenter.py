@@ -59,6 +59,7 @@ class Segmenter:
         self.bank, self.proposer, self.descriptor, self.config = bank, proposer, descriptor, config
         self.obj_ids = torch.as_tensor(bank.obj_ids, dtype=torch.int64)
         self.preprocess = bank.preprocess_config
+        self.templates = bank.descriptors.to(descriptor.device)  # matched where the descriptors are computed
 
     def describe(self, image: np.ndarray, masks: torch.Tensor) -> torch.Tensor:
         """Descriptors [N, C] of the proposal crops, computed `proposal_chunk` masks at a time."""
@@ -69,14 +70,15 @@ class Segmenter:
         return torch.cat(chunks) if chunks else torch.zeros((0, self.descriptor.dim))
 
     def segment(self, image: np.ndarray, **context) -> Detections:
+        """Detections of the bank's objects in an RGB uint8 HxWx3 image (empty when nothing is proposed)."""
         check_image(image)
         start = time.perf_counter()
         proposals = filter_proposals(self.proposer(image, **context), self.config.proposal_filter)
         proposed = time.perf_counter()
         query = self.describe(image, proposals.masks)
+        synchronize(query.device)
         described = time.perf_counter()
-        bank = self.bank.descriptors.to(query.device)
-        result = match(query, bank, proposals.boxes.to(query.device), self.config.matching)
+        result = match(query, self.templates, proposals.boxes.to(query.device), self.config.matching)
         kept = result.proposal_index.cpu()
         matched = time.perf_counter()
         return Detections(
@@ -86,3 +88,9 @@ class Segmenter:
             scores=result.score.cpu().float(),
             timings={"proposals": proposed - start, "descriptors": described - proposed, "matching": matched - described},
         )
+
+
+def synchronize(device: torch.device) -> None:
+    """Wait for queued GPU work so that stage timings are honest."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
