@@ -70,8 +70,8 @@ def test_both_objects_are_found_with_the_right_ids(bank, lite0, scene_proposals)
         assert on_object, f"no detection on obj {obj_id}"
         assert int(detections.obj_ids[on_object[0]]) == obj_id  # the best detection there has the right id
         assert iou(detections.masks[on_object[0]], mask) >= 0.9
-    assert 5 not in detections.obj_ids.tolist() or detections.scores[detections.obj_ids == 5].max() < min(
-        detections.scores[detections.obj_ids == obj_id].max() for obj_id in truth)  # green is absent
+    green = detections.scores[detections.obj_ids == 5]  # the green object is not in the scene
+    assert len(green) == 0 or green.max() < min(detections.scores[detections.obj_ids == o].max() for o in truth)
     assert set(detections.timings) == set(STAGES) and all(t >= 0 for t in detections.timings.values())
     assert detections.seconds == pytest.approx(sum(detections.timings.values()))
 
