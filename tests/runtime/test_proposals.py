@@ -161,6 +161,21 @@ def test_fastsam_without_ultralytics_names_the_extra(monkeypatch):
         build_proposer("fastsam")
 
 
+def test_fastsam_proposer_returns_full_resolution_masks(tmp_path, monkeypatch):
+    """With the extra installed: FastSAM's class on a random-weight YOLOv8-seg net (FastSAM's architecture)."""
+    monkeypatch.setenv("YOLO_CONFIG_DIR", str(tmp_path))
+    monkeypatch.setenv("YOLO_OFFLINE", "1")
+    ultralytics = pytest.importorskip("ultralytics")
+    ultralytics.YOLO("yolov8n-seg.yaml").save(tmp_path / "fastsam_random.pt")
+    from cnos_runtime.config import FastSamConfig
+
+    proposer = build_proposer("fastsam", weights=tmp_path / "fastsam_random.pt", config=FastSamConfig(conf=1e-4))
+    image, _ = two_object_image()
+    proposals = proposer(image)
+    assert len(proposals) > 0
+    assert_well_formed(proposals, image)
+
+
 def write_gt_scene(root, masks):
     """A one-image BOP split test/000001 with `masks` as mask_visib files."""
     layout = DatasetLayout(root, "test")
