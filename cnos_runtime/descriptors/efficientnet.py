@@ -23,6 +23,8 @@ LITE_MEAN, LITE_STD = 127.0 / 255.0, 128.0 / 255.0
 
 
 class EfficientNetLite0Descriptor(Descriptor):
+    channels_last = True
+
     def features(self, batch: torch.Tensor) -> torch.Tensor:
         mean = torch.tensor(IMAGENET_MEAN, device=batch.device).view(1, 3, 1, 1)
         std = torch.tensor(IMAGENET_STD, device=batch.device).view(1, 3, 1, 1)
