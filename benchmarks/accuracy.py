@@ -12,7 +12,6 @@ descriptor contributes, not DINOv2's accuracy.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import tempfile
 import time

@@ -8,8 +8,6 @@ segment time instead of silently comparing incompatible features.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -20,6 +18,7 @@ from safetensors.torch import save_file
 from tqdm import tqdm
 
 from . import __version__
+from .atomic import atomic_path
 from .config import PreprocessConfig
 from .descriptors import Descriptor
 from .errors import CnosError
@@ -103,17 +102,11 @@ def build_bank(pack: TemplatePack | str | Path, descriptor: Descriptor,
 def save_bank(bank: Bank, path: str | Path) -> Path:
     """Write the bank as one safetensors file, atomically (temporary sibling, then rename)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     tensors = {"descriptors": bank.descriptors.contiguous().float(),
                "obj_ids": torch.tensor(bank.obj_ids, dtype=torch.int64)}
     metadata = {key: json.dumps(value) for key, value in bank.metadata.items()}
-    handle, temp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(handle)
-    try:
-        save_file(tensors, temp_name, metadata=metadata)
-        os.replace(temp_name, path)
-    finally:
-        Path(temp_name).unlink(missing_ok=True)
+    with atomic_path(path) as temp:
+        save_file(tensors, str(temp), metadata=metadata)
     return path
 
 

@@ -8,8 +8,6 @@ Every missing or malformed file raises CnosError naming the file and the problem
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -17,6 +15,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from .atomic import write_bytes_atomic
 from .errors import CnosError
 
 TARGETS_FILE = "test_targets_bop19.json"
@@ -49,27 +48,12 @@ def _to_jsonable(value: Any) -> Any:
     return value
 
 
-def default_mode(directory: bool = False) -> int:
-    """The permissions a plain open()/mkdir() would give under the current umask (mkstemp/mkdtemp use 0600/0700)."""
-    umask = os.umask(0)
-    os.umask(umask)
-    return (0o777 if directory else 0o666) & ~umask
-
-
-def save_json_atomic(path: str | Path, obj: Any) -> Path:
-    """Write `obj` as JSON via a temporary sibling file renamed into place (numpy values are converted)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(handle, "w", encoding="utf-8") as out:
-            json.dump(_to_jsonable(obj), out, indent=2)
-        os.chmod(temp_name, default_mode())
-        os.replace(temp_name, path)
-    except BaseException:
-        Path(temp_name).unlink(missing_ok=True)
-        raise
-    return path
+def save_json_atomic(path: str | Path, obj: Any, indent: int | None = 2) -> Path:
+    """Write `obj` as JSON via a temporary sibling file renamed into place (numpy values are converted);
+    `indent=None` writes it compactly (results files with long RLE counts)."""
+    separators = None if indent is not None else (",", ":")
+    text = json.dumps(_to_jsonable(obj), indent=indent, separators=separators)
+    return write_bytes_atomic(path, text.encode("utf-8"))
 
 
 def _int_keyed(path: Path, data: Any) -> dict[int, Any]:

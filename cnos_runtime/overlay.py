@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from .atomic import write_bytes_atomic
 from .errors import CnosError
 
 MASK_OPACITY = 0.5
@@ -62,13 +61,5 @@ def save_overlay(path: str | Path, image: np.ndarray, detections) -> Path:
     ok, encoded = cv2.imencode(".png", cv2.cvtColor(draw_overlay(image, detections), cv2.COLOR_RGB2BGR))
     if not ok:
         raise CnosError(f"{path}: could not encode the overlay as PNG")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(handle, "wb") as out:
-            out.write(encoded.tobytes())
-        os.replace(temp_name, path)
-    except BaseException:
-        Path(temp_name).unlink(missing_ok=True)
-        raise
+    write_bytes_atomic(path, encoded.tobytes())
     return path

@@ -23,6 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from . import __version__, bop_io
+from .atomic import default_mode
 from .errors import CnosError
 from .icosphere import icosphere_directions, subdivisions_for_views
 from .images import load_rgb
@@ -278,7 +279,7 @@ def write_pbr_pack(dataset_root: str | Path, out: str | Path, split: str = "trai
                             f"{config.min_visib_fract}; lower --min-visib or render more images")
     out.parent.mkdir(parents=True, exist_ok=True)
     temp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    os.chmod(temp, bop_io.default_mode(directory=True))
+    os.chmod(temp, default_mode(directory=True))
     try:
         entries = []
         with tqdm(total=len(obj_ids) * len(directions), desc="pbr templates", unit="view",

@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
-from .bop_io import default_mode
+from .atomic import atomic_path
 
 
 def plot_ap_per_object(per_object_ap: dict[int, float | None], mean_ap: float, path: str | Path,
@@ -32,16 +30,9 @@ def plot_ap_per_object(per_object_ap: dict[int, float | None], mean_ap: float, p
     axes.set_title(f"{title}\nmean AP {mean_ap:.3f} (dashed)" if title else f"mean AP {mean_ap:.3f} (dashed)",
                    fontsize=10)
     figure.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp_name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
-    os.close(handle)
     try:
-        figure.savefig(temp_name, format="png")
-        os.chmod(temp_name, default_mode())
-        os.replace(temp_name, path)
-    except BaseException:
-        Path(temp_name).unlink(missing_ok=True)
-        raise
+        with atomic_path(path, suffix=".png") as temp:
+            figure.savefig(temp, format="png")
     finally:
         plt.close(figure)
     return path

@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from .bop_io import save_json_atomic
 from .errors import CnosError
 
 
@@ -58,15 +56,5 @@ def results_filename(method: str, dataset: str, split: str) -> str:
 
 
 def write_results_atomic(path: str | Path, entries: list[dict]) -> Path:
-    """Write the results list compactly through a temporary sibling file renamed into place."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(handle, "w", encoding="utf-8") as out:
-            json.dump(entries, out, separators=(",", ":"))
-        os.replace(temp_name, path)
-    except BaseException:
-        Path(temp_name).unlink(missing_ok=True)
-        raise
-    return path
+    """Write the results list compactly (long RLE count lists), atomically."""
+    return save_json_atomic(path, entries, indent=None)

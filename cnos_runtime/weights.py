@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import tempfile
 import urllib.error
 import urllib.request
 from dataclasses import dataclass
@@ -19,6 +18,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from .atomic import atomic_path
 from .errors import CnosError
 
 _DINOV2 = "https://dl.fbaipublicfiles.com/dinov2"
@@ -84,24 +84,19 @@ def _fetch(url: str, out, progress: bool) -> None:
 
 def download(checkpoint: Checkpoint, destination: Path, progress: bool = True) -> Path:
     """Download into a temporary sibling, check the sha256, then rename into place; Ctrl+C leaves nothing."""
-    destination.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp_name = tempfile.mkstemp(prefix=f".{destination.name}.", suffix=".part", dir=destination.parent)
-    temp = Path(temp_name)
     try:
-        with os.fdopen(handle, "wb") as out:
-            _fetch(checkpoint.url, out, progress)
-        digest = sha256_file(temp)
-        if digest != checkpoint.sha256:
-            raise CnosError(f"{checkpoint.url}: downloaded file has sha256 {digest}, expected {checkpoint.sha256}; "
-                            "the download is corrupt or the file changed upstream")
-        os.replace(temp, destination)
+        with atomic_path(destination, suffix=".part") as temp:
+            with temp.open("wb") as out:
+                _fetch(checkpoint.url, out, progress)
+            digest = sha256_file(temp)
+            if digest != checkpoint.sha256:
+                raise CnosError(f"{checkpoint.url}: downloaded file has sha256 {digest}, expected {checkpoint.sha256}; "
+                                "the download is corrupt or the file changed upstream")
     except (urllib.error.URLError, OSError) as error:
         raise CnosError(
             f"{destination}: checkpoint not found and the download from {checkpoint.url} failed ({error}); "
             f"download it there yourself or pass its path"
         ) from None
-    finally:
-        temp.unlink(missing_ok=True)
     return destination
 
 

@@ -7,6 +7,7 @@ import pytest
 from PIL import Image
 
 from cnos_runtime import bop_io
+from cnos_runtime.atomic import default_mode
 from cnos_runtime.errors import CnosError
 
 
@@ -79,7 +80,7 @@ def test_layout_paths_and_atomic_save(tmp_path):
     out = bop_io.save_json_atomic(tmp_path / "o" / "x.json", {1: np.arange(3), "f": np.float32(0.5)})
     assert json.loads(out.read_text()) == {"1": [0, 1, 2], "f": 0.5}
     assert [p.name for p in out.parent.iterdir()] == ["x.json"]
-    assert out.stat().st_mode & 0o777 == bop_io.default_mode()  # not mkstemp's private 0600
+    assert out.stat().st_mode & 0o777 == default_mode()  # not mkstemp's private 0600
 
 
 def test_real_linemod_depth_reads_in_mm(shared_real):

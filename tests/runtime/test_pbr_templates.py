@@ -10,6 +10,7 @@ import pytest
 from synthetic_bop import DEPTH_SCALE, K, box_corners, colour_of_image, project_hull, write_train_pbr
 
 from cnos_runtime import bop_io
+from cnos_runtime.atomic import default_mode
 from cnos_runtime.commands import pbr_templates as command
 from cnos_runtime.errors import CnosError
 from cnos_runtime.icosphere import icosphere_directions
@@ -89,7 +90,7 @@ def test_rewrite_replaces_the_pack_atomically_and_errors_leave_it(dataset, tmp_p
     out = write_pbr_pack(root, tmp_path / "pack", config=CONFIG, obj_ids=[1], progress=False)
     write_pbr_pack(root, out, config=CONFIG, obj_ids=[2], progress=False)
     assert load_pack(out).obj_ids == [2]
-    assert out.stat().st_mode & 0o777 == bop_io.default_mode(directory=True)  # not mkdtemp's private 0700
+    assert out.stat().st_mode & 0o777 == default_mode(directory=True)  # not mkdtemp's private 0700
     with pytest.raises(CnosError, match=r"object 1 has no instance with visib_fract >= 1.01"):
         write_pbr_pack(root, out, config=PbrTemplateConfig(views=12, min_visib_fract=1.01), progress=False)
     with pytest.raises(CnosError, match="--views must be one of"):
