@@ -10,7 +10,6 @@ import numpy as np
 import torch
 
 from .config import SegmenterConfig
-from .errors import CnosError
 from .matching import match
 from .preprocess import crop_proposals
 from .proposals import Proposals, check_image
@@ -38,24 +37,11 @@ class Detections:
         return float(sum(self.timings.get(stage, 0.0) for stage in STAGES))
 
 
-def check_descriptor_matches_bank(bank, descriptor) -> None:
-    """A bank may only be matched with the descriptor (name, weights, input size, dim) that built it."""
-    rebuild = f"rebuild the bank with `cnos bank PACK --descriptor {descriptor.name}` and these weights"
-    if bank.metadata.get("descriptor") != descriptor.name:
-        raise CnosError(f"the bank was built with descriptor {bank.metadata.get('descriptor')!r}, not "
-                        f"{descriptor.name!r}; {rebuild}")
-    for key, value in (("weights_sha256", descriptor.weights_sha256), ("input_size", descriptor.input_size),
-                       ("descriptor_dim", descriptor.dim)):
-        if bank.metadata.get(key) != value:
-            raise CnosError(f"the bank's {key} is {bank.metadata.get(key)!r} but the {descriptor.name} descriptor "
-                            f"has {value!r}; {rebuild}")
-
-
 class Segmenter:
     """Segments the bank's objects in RGB images; `segment(image, **context)` (context only for `gt`)."""
 
     def __init__(self, bank, proposer: Callable[..., Proposals], descriptor, config: SegmenterConfig = SegmenterConfig()):
-        check_descriptor_matches_bank(bank, descriptor)
+        bank.check_descriptor(descriptor)
         self.bank, self.proposer, self.descriptor, self.config = bank, proposer, descriptor, config
         self.obj_ids = torch.as_tensor(bank.obj_ids, dtype=torch.int64)
         self.preprocess = bank.preprocess_config
