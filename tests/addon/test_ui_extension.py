@@ -64,7 +64,7 @@ def test_manifest_fields_match_the_project():
     assert manifest["schema_version"] == "1.0.0"
     assert manifest["type"] == "add-on"
     assert manifest["version"] == project["version"]
-    assert manifest["license"] == [f"SPDX:{project['license']['text']}"]
+    assert manifest["license"] == [f"SPDX:{project['license']}"]
     assert manifest["blender_version_min"] == "4.2.0"
     assert set(manifest["permissions"]) == {"files"}
 

@@ -2,6 +2,7 @@
 
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -150,10 +151,9 @@ def test_reads_a_pack_written_by_the_addon(tmp_path):
     from blender_addon.core.onboard import onboard
     from cnos_runtime.bank import build_bank
     from cnos_runtime.descriptors import build_descriptor
-    from conftest import REPO_ROOT
 
     config = OnboardConfig(views=12, samples=2, resolution=48, depth=False, denoise=False)
-    out = onboard([REPO_ROOT / "scenes" / "assets" / "mug.ply"], tmp_path / "pack", config, obj_ids=[4])
+    out = onboard([Path(__file__).resolve().parents[2] / "scenes" / "assets" / "mug.ply"], tmp_path / "pack", config, obj_ids=[4])
     pack = load_pack(out)
     (obj,) = pack.objects
     assert obj.obj_id == 4 and len(obj.views) == 12
