@@ -47,7 +47,8 @@ def register() -> None:
     if _on_load_post not in bpy.app.handlers.load_post:
         bpy.app.handlers.load_post.append(_on_load_post)
     # bpy.data is restricted while add-ons load at start-up; the current file gets the defaults just after.
-    bpy.app.timers.register(apply_to_new_scenes, first_interval=0.0)
+    # Persistent: a file loaded before the timer fires must not free it (Blender 4.2 then crashes at exit).
+    bpy.app.timers.register(apply_to_new_scenes, first_interval=0.0, persistent=True)
 
 
 def unregister() -> None:
