@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import bpy
 import numpy as np
 
+from .compat import use_shader_nodes
 from .config import OnboardConfig
 from .errors import OnboardingError
 from .model_import import import_model, mesh_vertices
@@ -75,7 +76,7 @@ def _table(scene, spec: SceneSpec):
     mesh = bpy.data.meshes.new("CNOS table")
     mesh.from_pydata([(-half, -half, 0), (half, -half, 0), (half, half, 0), (-half, half, 0)], [], [(0, 1, 2, 3)])
     material = bpy.data.materials.new("CNOS table")
-    material.use_nodes = True
+    use_shader_nodes(material)
     nodes, links = material.node_tree.nodes, material.node_tree.links
     bsdf = next(node for node in nodes if node.type == "BSDF_PRINCIPLED")
     bsdf.inputs["Roughness"].default_value = spec.table.roughness
@@ -97,7 +98,7 @@ def _table(scene, spec: SceneSpec):
 
 def _world(scene, spec: SceneSpec) -> None:
     world = bpy.data.worlds.new("CNOS scene world")
-    world.use_nodes = True
+    use_shader_nodes(world)
     background = next(node for node in world.node_tree.nodes if node.type == "BACKGROUND")
     background.inputs["Color"].default_value = (*spec.table.background_color, 1.0)
     scene.world = world
