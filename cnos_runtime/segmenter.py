@@ -11,6 +11,7 @@ import torch
 
 from .config import SegmenterConfig
 from .matching import match
+from .memory import fix_mmap_threshold
 from .preprocess import crop_proposals
 from .proposals import Proposals, check_image
 from .proposals.filter import filter_proposals
@@ -42,6 +43,7 @@ class Segmenter:
 
     def __init__(self, bank, proposer: Callable[..., Proposals], descriptor, config: SegmenterConfig = SegmenterConfig()):
         bank.check_descriptor(descriptor)
+        fix_mmap_threshold()
         self.bank, self.proposer, self.descriptor, self.config = bank, proposer, descriptor, config
         self.obj_ids = torch.as_tensor(bank.obj_ids, dtype=torch.int64)
         self.preprocess = bank.preprocess_config
