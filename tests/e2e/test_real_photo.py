@@ -46,6 +46,6 @@ def test_bottle_found_as_published(shared_real, tmp_path):
     reference = published_mask(np.asarray(Image.open(demo / "reference_result.png").convert("RGB")))
     assert reference.shape == ours.shape and reference.sum() > 5000  # the overlay was found
     iou = (ours & reference).sum() / (ours | reference).sum()
-    # Measured 0.83 with these settings (the mask misses the cap's rim); the cheese shaker beside it would give
-    # 0, a box around both about 0.4.
+    # Measured 0.83 with these settings (the mask misses the cap's rim); picking the cheese shaker beside it
+    # would give 0.
     assert iou >= 0.7, iou
