@@ -43,6 +43,11 @@ class Proposals:
         return Proposals(self.masks[keep], self.boxes[keep], self.scores[keep])
 
     @classmethod
+    def empty(cls, size: tuple[int, int]) -> "Proposals":
+        """No proposals, for an image of `size` (H, W)."""
+        return cls(torch.zeros((0, *size), dtype=torch.bool), torch.zeros((0, 4)), torch.zeros(0))
+
+    @classmethod
     def from_masks(cls, masks: torch.Tensor, scores: torch.Tensor) -> "Proposals":
         """Proposals from bool masks [N, H, W]; empty masks are dropped, boxes computed from the masks."""
         masks, scores = masks.bool(), scores.float()

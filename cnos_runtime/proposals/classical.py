@@ -171,7 +171,7 @@ class ClassicalProposer:
             scores.append(region_scores[candidates])
         scores = np.concatenate(scores).astype(np.float32)
         if len(scores) == 0:
-            return Proposals.from_masks(torch.zeros((0, *image.shape[:2]), dtype=torch.bool), torch.zeros(0))
+            return Proposals.empty(image.shape[:2])
         kept = deduplicate(np.concatenate(grid_masks), scores, config.dedupe_iou, config.max_proposals)
         masks = torch.from_numpy(np.stack([lookups[index][label_maps[index]] for index in kept]))
         return Proposals.from_masks(masks_to_size(masks, image.shape[:2]), torch.from_numpy(scores[kept]))

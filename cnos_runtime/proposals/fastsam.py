@@ -7,7 +7,6 @@ the official `FastSAM-x.pt` release, never an untrusted file. The other proposer
 from __future__ import annotations
 
 import numpy as np
-import torch
 
 from ..config import FastSamConfig
 from ..errors import CnosError
@@ -45,7 +44,7 @@ class FastSamProposer:
             verbose=False,
         )[0]
         if result.masks is None:
-            return Proposals.from_masks(torch.zeros((0, *image.shape[:2]), dtype=torch.bool), torch.zeros(0))
+            return Proposals.empty(image.shape[:2])
         masks = masks_to_size(result.masks.data.cpu() > 0.5, image.shape[:2])
         return Proposals.from_masks(masks, result.boxes.conf.cpu().float())
 

@@ -32,8 +32,9 @@ class GtProposer:
                 raise CnosError(f"{path}: mask is {mask.shape[1]}x{mask.shape[0]} but the image is "
                                 f"{image.shape[1]}x{image.shape[0]}")
             masks.append(mask)
-        stacked = torch.from_numpy(np.stack(masks)) if masks else torch.zeros((0, *image.shape[:2]), dtype=torch.bool)
-        return Proposals.from_masks(stacked, torch.ones(len(stacked)))
+        if not masks:
+            return Proposals.empty(image.shape[:2])
+        return Proposals.from_masks(torch.from_numpy(np.stack(masks)), torch.ones(len(masks)))
 
 
 def build_gt_proposer(weights=None, device: str = "cpu", config: DatasetLayout | None = None) -> GtProposer:

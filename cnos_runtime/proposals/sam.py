@@ -37,7 +37,7 @@ class SamProposer:
         small = resize_to_width(image, self.config.input_width)
         records = self.generator.generate(small)
         if not records:
-            return Proposals.from_masks(torch.zeros((0, *image.shape[:2]), dtype=torch.bool), torch.zeros(0))
+            return Proposals.empty(image.shape[:2])
         masks = torch.from_numpy(np.stack([record["segmentation"] for record in records]))
         scores = torch.tensor([record["predicted_iou"] for record in records], dtype=torch.float32)
         return Proposals.from_masks(masks_to_size(masks, image.shape[:2]), scores)
