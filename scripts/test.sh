@@ -2,6 +2,6 @@
 # Set up everything from nothing and run the whole test suite, then the Blender 4.2 LTS compatibility check.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup_env.sh blender,runtime,dev
+bash scripts/setup_env.sh all
 .venv/bin/python -m pytest -q -p no:cacheprovider "$@"
 bash .ci/blender42_check.sh
