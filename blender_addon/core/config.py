@@ -1,6 +1,6 @@
 """Typed onboarding settings, with the CNOS defaults and the render settings tuned for a small CPU."""
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 VIEW_COUNTS = {12: 1, 42: 2, 162: 3, 642: 4}
 """Number of views -> subdivisions of Blender's icosphere."""
@@ -43,6 +43,3 @@ class OnboardConfig:
     @property
     def subdivisions(self) -> int:
         return VIEW_COUNTS[self.views]
-
-    def to_dict(self) -> dict:
-        return asdict(self)
