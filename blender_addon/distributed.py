@@ -13,7 +13,9 @@ Ray is imported lazily.
 
 from __future__ import annotations
 
+import os
 import shutil
+import sys
 from collections.abc import Generator, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
@@ -58,6 +60,24 @@ def ray_session(address: str) -> Iterator[object]:
         ray.shutdown()
 
 
+def _import_bpy_on_one_core() -> None:
+    """Import bpy in a Ray task's fresh worker while the process sees one core, then give it all back.
+
+    Blender sizes its TBB thread pool from the process's CPU affinity when bpy is imported. A task renders with
+    one Cycles thread, and a pool sized for every core keeps a spare worker spinning in sched_yield the whole
+    time: measured on one 42-view model, 31.7 CPU-s with the spinning worker, 15.7 CPU-s without it. The
+    affinity is restored at once, so the render thread may still run on any core.
+    """
+    if "bpy" in sys.modules or not hasattr(os, "sched_setaffinity"):
+        return
+    cores = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {min(cores)})
+    try:
+        import bpy  # noqa: F401
+    finally:
+        os.sched_setaffinity(0, cores)
+
+
 @dataclass
 class OnboardReport:
     """The pack written and the models left out by keep_going, as (model file, reason)."""
@@ -68,6 +88,7 @@ class OnboardReport:
 
 def _onboard_object(model: Path, obj_id: int, tmp: Path, config: OnboardConfig, queue) -> tuple[dict, dict, dict]:
     """Ray task: render one model into the temporary pack folder; returns (entry, models_info, header)."""
+    _import_bpy_on_one_core()
     from .core import pack
     from .core.onboard import RenderSetup, render_object
 
@@ -198,6 +219,7 @@ def _onboard_ray_locked(models: list[Path], out_dir: Path, config: OnboardConfig
 def _render_images(spec, tmp: Path, dataset_name: str, start: int, stop: int, queue) -> tuple[dict, str]:
     """Ray task: render images start..stop-1 of the spec into the temporary dataset folder (the first task also
     writes models/ and camera.json); returns their JSON records and the Blender version."""
+    _import_bpy_on_one_core()
     import bpy
 
     from .scenes.build import build_scene, remove_scene

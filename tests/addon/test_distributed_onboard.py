@@ -222,3 +222,42 @@ def test_cli_keep_going_prints_the_pack_lists_the_failure_and_exits_1(models, tm
     assert "flat.ply" in line and "zero-size mesh" in line
     manifest = json.loads((tmp_path / "pack" / "pack.json").read_text())
     assert [entry["name"] for entry in manifest["objects"]] == ["box"]
+
+
+PROBE = """
+import os, resource, sys, time
+sys.path.insert(0, {repo!r})
+cores = os.sched_getaffinity(0)
+if sys.argv[1] == "one-core":
+    from blender_addon.distributed import _import_bpy_on_one_core
+    _import_bpy_on_one_core()
+import bpy
+assert os.sched_getaffinity(0) == cores  # every core is usable again after the import
+scene = bpy.context.scene
+scene.render.engine, scene.cycles.device, scene.cycles.samples = "CYCLES", "CPU", 32
+scene.render.threads_mode, scene.render.threads = "FIXED", 1
+scene.render.resolution_x = scene.render.resolution_y = 48
+scene.render.filepath = sys.argv[2]
+before, wall = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+bpy.ops.render.render(write_still=True)
+after, wall = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter() - wall
+cpu = after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
+print(len(os.listdir("/proc/self/task")), cpu, wall)
+"""
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2 or not Path("/proc/self/task").is_dir(),
+                    reason="needs Linux and 2 cores")
+def test_task_bpy_has_no_spinning_thread_pool(tmp_path):
+    """A Ray task's bpy, imported through _import_bpy_on_one_core, renders one Cycles thread on one core:
+    no spare TBB worker spins beside it (measured: 31.7 vs 15.7 CPU-s per model), and all cores stay usable."""
+    script = tmp_path / "probe.py"
+    script.write_text(PROBE.format(repo=str(REPO)))
+    runs = {}
+    for mode in ("plain", "one-core"):
+        output = subprocess.run([sys.executable, str(script), mode, str(tmp_path / f"{mode}.png")],
+                                capture_output=True, text=True, timeout=120, check=True).stdout
+        threads, cpu, wall = output.split()[-3:]
+        runs[mode] = int(threads), float(cpu), float(wall)
+    assert runs["one-core"][0] < runs["plain"][0]  # no TBB worker beside the render thread
+    assert runs["one-core"][1] <= 1.2 * runs["one-core"][2] + 0.05  # at most one core busy while rendering
