@@ -4,6 +4,9 @@ import bpy
 
 from .job import STATUS, selected_meshes
 
+RENDER_SETTINGS = ("views", "samples", "resolution", "lighting", "seed", "units", "device", "depth", "depth_png")
+"""The settings drawn in one column, in this order."""
+
 
 class CNOS_PT_templates(bpy.types.Panel):
     """Onboard CAD models: choose models and settings, preview the cameras, render the template pack."""
@@ -29,7 +32,7 @@ class CNOS_PT_templates(bpy.types.Panel):
         layout.prop(settings, "obj_ids")
 
         column = layout.column(align=True)
-        for name in ("views", "samples", "resolution", "lighting", "seed", "units", "device", "depth"):
+        for name in RENDER_SETTINGS:
             column.prop(settings, name)
         layout.prop(settings, "output_dir")
 

@@ -53,6 +53,8 @@ class CNOS_PG_settings(bpy.types.PropertyGroup):
                               items=_enum_items(UNITS), default=DEFAULTS.units),
         "seed": IntProperty(name="Seed", description="Seed of the random lighting", min=0, default=DEFAULTS.seed),
         "depth": BoolProperty(name="Depth", description="Also write depth maps (EXR, mm)", default=DEFAULTS.depth),
+        "depth_png": BoolProperty(name="PNG Depth", description="Also write 16-bit PNG depth (mm / 0.1, BOP "
+                                  "style), readable by bop_toolkit as a split's depth", default=DEFAULTS.depth_png),
         "defaults_applied": BoolProperty(default=False, options={"HIDDEN"}),
     }
 
@@ -61,7 +63,8 @@ def onboard_config(settings) -> OnboardConfig:
     """The OnboardConfig the settings describe (raises ValueError on a bad combination)."""
     return OnboardConfig(views=int(settings.views), samples=settings.samples, resolution=settings.resolution,
                          units=settings.units, lighting=settings.lighting, seed=settings.seed,
-                         device=settings.device, depth=settings.depth)
+                         device=settings.device, depth=settings.depth,
+                         depth_png=settings.depth_png)
 
 
 def parse_obj_ids(text: str) -> list[int] | None:

@@ -158,6 +158,41 @@ def test_render_operator_writes_a_pack_of_the_selected_object(addon, cone, tmp_p
     assert not STATUS.running
 
 
+def test_png_depth_option_writes_bop_depth_beside_the_exr(addon, cone, tmp_path):
+    """The panel's "PNG Depth" reaches the pack as the CLI's --depth-png: 16-bit PNGs whose depth_scale (0.1)
+    gives the EXR's mm, recorded in pack.json; without it the views have the EXR only."""
+    import OpenEXR
+
+    from blender_addon.ui.panel import RENDER_SETTINGS
+    from blender_addon.ui.properties import CNOS_PG_settings
+    from cnos_runtime import bop_io
+
+    # the panel draws every setting of the scene's property group
+    drawn_elsewhere = {"source", "models_dir", "obj_ids", "output_dir", "defaults_applied"}
+    assert set(CNOS_PG_settings.__annotations__) - drawn_elsewhere == set(RENDER_SETTINGS)
+    assert not addon.depth_png  # off by default, as on the command line
+    out_dir = tmp_path / "pack"
+    _tiny(addon, out_dir, obj_ids="3", depth_png=True)
+    assert bpy.ops.cnos.render_templates() == {"FINISHED"}
+
+    manifest = json.loads((out_dir / "pack.json").read_text())
+    assert manifest["render"]["depth"] and manifest["render"]["depth_png"]
+    layout = bop_io.DatasetLayout(out_dir, "templates")
+    cameras = bop_io.load_scene_camera(layout.scene_camera_path(3))
+    for view_id in range(12):
+        path = layout.depth_path(3, view_id)
+        assert path.suffix == ".png" and cameras[view_id]["depth_scale"] == 0.1
+        depth = bop_io.read_depth(path, cameras[view_id]["depth_scale"])
+        exr = np.asarray(OpenEXR.File(str(path.with_suffix(".exr"))).channels()["Z"].pixels)
+        assert np.abs(depth - exr).max() <= 0.05 + 1e-3 and (depth > 0).sum() > 50
+
+    _tiny(addon, tmp_path / "exr_only", obj_ids="3", depth_png=False)
+    assert bpy.ops.cnos.render_templates() == {"FINISHED"}
+    depth_files = sorted(p.name for p in (tmp_path / "exr_only" / "templates" / "000003" / "depth").iterdir())
+    assert depth_files == [f"{view_id:06d}.exr" for view_id in range(12)]
+    assert not json.loads((tmp_path / "exr_only" / "pack.json").read_text())["render"]["depth_png"]
+
+
 def test_preview_cameras_are_the_template_cameras(addon, cone, tmp_path):
     cone.modifiers.new("copies", "ARRAY").count = 3  # the rendered mesh is three cones: framing must follow it
     _tiny(addon, tmp_path / "pack", obj_ids="1")
