@@ -72,7 +72,8 @@ def _onboard_object(model: Path, obj_id: int, tmp: Path, config: OnboardConfig, 
     from .core.onboard import RenderSetup, render_object
 
     shutil.rmtree(tmp / pack.object_folder(obj_id), ignore_errors=True)  # a retried task starts afresh
-    (tmp / pack.model_file(obj_id)).unlink(missing_ok=True)
+    for relative in (pack.model_file(obj_id), pack.texture_file(obj_id)):
+        (tmp / relative).unlink(missing_ok=True)
 
     def report(step: Progress) -> None:
         if step.done:
@@ -90,7 +91,7 @@ def _restore_previous(out_dir: Path, tmp: Path, obj_id: int) -> None:
     """keep_going: a failed model leaves the pack's previous version of its obj id, if any, as it was."""
     from .core import pack
 
-    for relative in (pack.object_folder(obj_id), pack.model_file(obj_id)):
+    for relative in (pack.object_folder(obj_id), pack.model_file(obj_id), pack.texture_file(obj_id)):
         target, source = tmp / relative, out_dir / relative
         if target.is_dir():
             shutil.rmtree(target)

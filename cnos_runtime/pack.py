@@ -50,6 +50,11 @@ def model_file(obj_id: int) -> str:
     return f"models/obj_{obj_id:06d}.ply"
 
 
+def texture_file(obj_id: int) -> str:
+    """The pack-relative path of a textured model's texture, named by its PLY's `comment TextureFile`."""
+    return f"models/obj_{obj_id:06d}.png"
+
+
 def view_file(kind: str, view_id: int, suffix: str = ".png") -> str:
     """A view's image inside its object folder: `kind` is RGB_DIR or DEPTH_DIR (suffix ".exr", or ".png" for
     the optional 16-bit depth)."""

@@ -102,31 +102,14 @@ def assign_material(obj, material) -> None:
 
 
 def vertex_colors_uint8(obj) -> np.ndarray | None:
-    """sRGB uint8 [N, 3] per-vertex colours for the pack's model copy: from a colour attribute, or sampled
-    from the base-colour texture of a single textured material at each vertex's UV; None when neither."""
-    mesh = obj.data
-    count = len(mesh.vertices)
-    point_colours = [a for a in mesh.color_attributes if a.domain == "POINT"]
-    if point_colours:
-        values = np.empty(count * 4, np.float32)
-        point_colours[0].data.foreach_get("color_srgb", values)
-        return np.round(values.reshape(-1, 4)[:, :3] * 255).astype(np.uint8)
-    image = _single_base_texture(obj)
-    if image is None or not mesh.uv_layers:
+    """sRGB uint8 [N, 3] per-vertex colours of the mesh's first point colour attribute, None without one (a
+    textured mesh is written with its texture instead, see uv_texture)."""
+    point_colours = [a for a in obj.data.color_attributes if a.domain == "POINT"]
+    if not point_colours:
         return None
-    loop_uv = np.empty(len(mesh.loops) * 2, np.float32)
-    mesh.uv_layers.active.data.foreach_get("uv", loop_uv)
-    corner_verts = np.empty(len(mesh.loops), np.int32)
-    mesh.loops.foreach_get("vertex_index", corner_verts)
-    vertex_uv = np.zeros((count, 2), np.float32)
-    vertex_uv[corner_verts] = loop_uv.reshape(-1, 2)
-    width, height = image.size
-    pixels = np.empty(width * height * image.channels, np.float32)
-    image.pixels.foreach_get(pixels)
-    pixels = pixels.reshape(height, width, image.channels)
-    cols = np.clip((vertex_uv[:, 0] % 1.0) * width, 0, width - 1).astype(int)
-    rows = np.clip((vertex_uv[:, 1] % 1.0) * height, 0, height - 1).astype(int)
-    return np.round(np.clip(pixels[rows, cols, :3], 0, 1) * 255).astype(np.uint8)
+    values = np.empty(len(obj.data.vertices) * 4, np.float32)
+    point_colours[0].data.foreach_get("color_srgb", values)
+    return np.round(values.reshape(-1, 4)[:, :3] * 255).astype(np.uint8)
 
 
 def uv_texture(obj):

@@ -10,12 +10,12 @@ import numpy as np
 
 from . import blend, lighting, pack, swap
 from . import camera as camera_maths
-from .bop_format import models_info_entry, write_ply_mm
+from .bop_format import models_info_entry
 from .config import OnboardConfig
 from .contact_sheet import contact_sheet
 from .errors import InputError
 from .manifest import addon_version
-from .materials import vertex_colors_uint8
+from .model_export import write_bop_model
 from .model_import import check_model_file, import_model, units_warning
 from .render import create_render_scene, render_view
 from .steps import Progress, run_steps
@@ -100,13 +100,16 @@ def _release(model: _Model, scene) -> None:
         scene.collection.objects.unlink(model.obj)
 
 
-def _world_mesh_mm(obj, scene) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Evaluated mesh of the object in world coordinates (mm): vertices, triangles, sRGB vertex colours."""
+def _world_mesh_mm(obj, scene) -> tuple[object, np.ndarray, np.ndarray]:
+    """The object evaluated as rendered (modifiers applied), its vertices in world coordinates (mm) and its
+    unit vertex normals in world coordinates."""
     layer = scene.view_layers[0]
     layer.update()
     evaluated = obj.evaluated_get(layer.depsgraph)
     vertices_mm = blend.world_vertices(obj, layer.depsgraph) * 1000.0 * scene.unit_settings.scale_length
-    return vertices_mm, blend.triangles(evaluated.data), vertex_colors_uint8(evaluated)
+    # normals transform by the inverse transpose of the object's linear part: n_world^T = n^T M^-1
+    normals = blend.vertex_normals(evaluated.data) @ np.linalg.inv(np.asarray(obj.matrix_world)[:3, :3])
+    return evaluated, vertices_mm, normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
 
 
 def _remove_scene(scene) -> None:
@@ -177,7 +180,8 @@ def render_object(setup: RenderSetup, model, obj_id: int, pack_dir: Path,
         prepared = _prepare(model, config.units, scene)
     try:
         yield Progress(done, total, f"obj {obj_id}: {prepared.note}")
-        vertices_mm, triangles, colours = _world_mesh_mm(prepared.obj, scene)
+        evaluated, vertices_mm, normals = _world_mesh_mm(prepared.obj, scene)
+        write_bop_model(pack_dir / pack.model_file(obj_id), evaluated, vertices_mm, normals)
         info = models_info_entry(vertices_mm)
         if prepared.owned and config.units == "auto":
             warning = units_warning(Path(model), info["diameter"] / 1000.0, prepared.obj["cnos_units"])
@@ -200,7 +204,6 @@ def render_object(setup: RenderSetup, model, obj_id: int, pack_dir: Path,
             images.append(view.rgb)
             yield Progress(done + view_id + 1, total, f"obj {obj_id}: view {view_id + 1}/{len(setup.directions)}")
         writer.finish(contact_sheet(images))
-        write_ply_mm(pack_dir / pack.model_file(obj_id), vertices_mm, triangles, colours)
     finally:
         _release(prepared, scene)
     entry = {"obj_id": obj_id, "name": prepared.name, "model": pack.model_file(obj_id),

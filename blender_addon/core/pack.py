@@ -22,6 +22,7 @@ from .pack_layout import (
     mask_file,
     model_file,
     object_folder,
+    texture_file,
     version_supported,
     view_file,
 )
@@ -63,7 +64,7 @@ def start_temporary(out_dir: Path, keep_from: dict | None, replaced_ids: set[int
     if keep_from is None:
         return swap.start_empty(out_dir)
     tmp = swap.new_temporary(out_dir)
-    skipped = {object_folder(i) for i in replaced_ids} | {model_file(i) for i in replaced_ids} | {MANIFEST}
+    skipped = {name for i in replaced_ids for name in (object_folder(i), model_file(i), texture_file(i))} | {MANIFEST}
 
     def ignore(folder, names):
         relative = Path(folder).relative_to(out_dir)

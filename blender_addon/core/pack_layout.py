@@ -16,6 +16,10 @@ def model_file(obj_id: int) -> str:
     return f"models/obj_{obj_id:06d}.ply"
 
 
+def texture_file(obj_id: int) -> str:
+    return f"models/obj_{obj_id:06d}.png"
+
+
 def view_file(kind: str, view_id: int, suffix: str = ".png") -> str:
     return f"{kind}/{view_id:06d}{suffix}"
 

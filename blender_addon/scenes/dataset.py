@@ -8,8 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core import blend, bop_format, materials
+from ..core import blend, bop_format
 from ..core.errors import InputError
+from ..core.model_export import write_bop_model
 from ..core.png import write_png
 from .build import BuiltScene
 from .spec import SceneSpec
@@ -60,16 +61,7 @@ class DatasetWriter:
         for obj_id, obj in sorted(self.built.models.items()):
             vertices_mm = blend.vertices(obj.data) * 1000.0 - self.model_centres[obj_id]
             normals = blend.vertex_normals(obj.data)
-            path = self.root / "models" / f"obj_{obj_id:06d}.ply"
-            texture = materials.uv_texture(obj)
-            if texture is None:
-                bop_format.write_ply_mm(path, vertices_mm, blend.triangles(obj.data),
-                                        materials.vertex_colors_uint8(obj), normals)
-            else:
-                source, uv, triangles, image = texture
-                write_png(path.with_suffix(".png"), image)
-                bop_format.write_ply_mm(path, vertices_mm[source], triangles, normals=normals[source],
-                                        texture_uv=uv, texture_file=path.with_suffix(".png").name)
+            write_bop_model(self.root / "models" / f"obj_{obj_id:06d}.ply", obj, vertices_mm, normals)
             infos[str(obj_id)] = bop_format.models_info_entry(vertices_mm)
         bop_format.write_json_atomic(self.root / "models" / "models_info.json", infos)
         K = self.built.K

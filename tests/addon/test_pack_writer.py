@@ -15,6 +15,7 @@ import trimesh
 from pack_checks import load_view, rasterise
 from PIL import Image
 from raster import iou
+from scipy.spatial import cKDTree
 
 from blender_addon.core.config import OnboardConfig
 from blender_addon.core.errors import InputError
@@ -189,6 +190,39 @@ def test_a_failing_progress_callback_stops_cleanly(models, tmp_path):
         onboard(models[:1], tmp_path / "pack", TINY, progress=stop_after_three)
     assert sorted(p.name for p in tmp_path.iterdir()) == [".pack.lock", "box.stl", "cone.ply"]
     assert [s.name for s in bpy.data.scenes if s.name.startswith("CNOS")] == []
+
+
+def test_pack_models_are_bop_models(tmp_path):
+    """models/obj_XXXXXX.ply as BOP writes models, which bop_toolkit's vispy renderer needs (it raised
+    KeyError 'normals' on packs before): mm, unit vertex normals that agree with the faces, and a textured
+    model's texture as texture_u/v with its PNG beside; re-onboarding an untextured model over it leaves no
+    stale texture."""
+    assets = REPO / "scenes" / "assets"
+    config = OnboardConfig(views=12, samples=1, resolution=32, units="mm")
+    pack = onboard([assets / "soup_can.ply", assets / "mug.ply"], tmp_path / "pack", config, obj_ids=[1, 2])
+    for obj_id, name in ((1, "soup_can"), (2, "mug")):
+        path, textured = pack / "models" / f"obj_{obj_id:06d}.ply", name == "soup_can"
+        header = path.read_bytes().split(b"end_header")[0].decode()
+        assert all(f"property float {axis}" in header for axis in ("nx", "ny", "nz"))
+        assert ("comment TextureFile obj_000001.png" in header) == textured == ("property float texture_u" in header)
+        assert ("property uchar red" in header) != textured
+        mesh, source = trimesh.load(path, process=False), trimesh.load(assets / f"{name}.ply", process=False)
+        normals = np.asarray(mesh.vertex_normals)
+        np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-3)
+        from_faces = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).vertex_normals
+        assert (np.einsum("ij,ij->i", from_faces, normals) > 0.5).mean() > 0.95
+        near = cKDTree(source.vertices).query_ball_point(mesh.vertices, 1e-3)  # mm, where the asset has them
+        assert all(near)
+        if textured:
+            texture = np.asarray(Image.open(path.with_suffix(".png")).convert("RGB"))
+            expected = np.asarray(Image.open(assets / "soup_can.png").convert("RGB"))
+            assert np.abs(texture.astype(int) - expected).max() <= 1
+            # each vertex keeps a UV of the asset's vertex at the same place (seams split, not merged)
+            uv, source_uv = np.asarray(mesh.visual.uv), np.asarray(source.visual.uv)
+            assert all(np.abs(source_uv[js] - uv[i]).max(axis=1).min() < 1e-6 for i, js in enumerate(near))
+    onboard([assets / "mug.ply"], pack, config, obj_ids=[1])
+    assert sorted(p.name for p in (pack / "models").iterdir()) == ["models_info.json", "obj_000001.ply",
+                                                                   "obj_000002.ply"]
 
 
 def test_pack_is_a_bop_split(tmp_path):

@@ -6,8 +6,8 @@ sheet, re-hashed for issue 12's render of the model's box only (masks, depth and
 test_render_shortcuts.py bounds the RGB change), and for issue 10's intended changes (boxes as calc_2d_bbox in
 scene_gt_info.json; new scene_gt_coco.json and test_targets_bop24.json; pack version 2 with BOP mask names, the
 masks moved byte for byte, pack.json records the version and depth_png; dataset models centred on their
-bounding box, with normals, textured ones with texture_u/v and their PNG, so models/ and scene_gt.json; every
-other file kept its digest).
+bounding box, with normals, textured ones with texture_u/v and their PNG, so models/ and scene_gt.json; the
+pack's model with vertex normals too, for bop_toolkit's vispy renderer; every other file kept its digest).
 Regenerate it only for an intended change, with
 `PYTHONPATH=$PWD python tests/addon/test_render_unchanged.py` (it rewrites the JSON). Cycles output was
 bit-identical run to run on this machine (checked by rendering twice), so every file, RGB included, is compared

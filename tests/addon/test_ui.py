@@ -7,6 +7,7 @@ import addon_utils
 import bpy
 import numpy as np
 import pytest
+import trimesh
 
 from blender_addon.core.blend import world_vertices
 from blender_addon.core.camera import bounding_sphere
@@ -152,6 +153,12 @@ def test_render_operator_writes_a_pack_of_the_selected_object(addon, cone, tmp_p
     assert rgbs[masks].mean() > 20  # a lit object
     manifest = json.loads((out_dir / "pack.json").read_text())
     assert manifest["render"]["samples"] == 2 and manifest["render"]["resolution"] == [48, 48]
+    # the model's vertex normals are turned with the object, as its vertices (world frame, BOP models)
+    model_path = out_dir / "models" / "obj_000007.ply"
+    assert b"property float nx" in model_path.read_bytes().split(b"end_header")[0]
+    model = trimesh.load(model_path, process=False)
+    from_faces = trimesh.Trimesh(model.vertices, model.faces, process=False).vertex_normals
+    assert (np.einsum("ij,ij->i", from_faces, model.vertex_normals) > 0.9).mean() > 0.9
     # onboarding from the UI leaves the user's object where it was
     assert cone.name in bpy.data.objects
     np.testing.assert_allclose(np.array(cone.matrix_world), matrix_before)

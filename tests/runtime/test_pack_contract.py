@@ -36,8 +36,8 @@ def test_addon_layout_module_imports_nothing():
 def test_addon_pack_writer_takes_its_names_from_the_layout_module():
     """core/pack.py defines none of the layout names itself, so pack_layout.py is what the add-on writes."""
     tree = ast.parse((CORE / "pack.py").read_text())
-    names = {"FORMAT", "VERSION", "MANIFEST", "object_folder", "model_file", "version_supported", "view_file",
-             "mask_file", "RGB_DIR", "MASK_DIR", "MASK_VISIB_DIR", "DEPTH_DIR"}
+    names = {"FORMAT", "VERSION", "MANIFEST", "object_folder", "model_file", "texture_file", "version_supported",
+             "view_file", "mask_file", "RGB_DIR", "MASK_DIR", "MASK_VISIB_DIR", "DEPTH_DIR"}
     defined = {target.id for node in tree.body if isinstance(node, ast.Assign) for target in ast.walk(node)
                if isinstance(target, ast.Name) and isinstance(target.ctx, ast.Store)}
     defined |= {node.name for node in tree.body if isinstance(node, ast.FunctionDef)}
@@ -56,6 +56,7 @@ def test_format_manifest_and_written_version_agree(layout):
 def test_object_and_model_paths_agree(layout, obj_id):
     assert layout.object_folder(obj_id) == pack.object_folder(obj_id)
     assert layout.model_file(obj_id) == pack.model_file(obj_id)
+    assert layout.texture_file(obj_id) == pack.texture_file(obj_id)
 
 
 @pytest.mark.parametrize("view_id", [0, 5, 641])
