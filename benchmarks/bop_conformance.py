@@ -230,7 +230,8 @@ def compare_gt_coco(ours_root: Path, theirs_root: Path, split: str) -> None:
     for scene_id in ours.scene_ids():
         mine = json.loads((ours.scene_dir(scene_id) / "scene_gt_coco.json").read_text())
         bop = json.loads((theirs.scene_dir(scene_id) / "scene_gt_coco.json").read_text())
-        images_equal &= mine["images"] == bop["images"]
+        # calc_gt_coco stamps each image with `date_captured` (now); ours leave it out to stay reproducible
+        images_equal &= mine["images"] == [{k: v for k, v in i.items() if k != "date_captured"} for i in bop["images"]]
         categories_equal &= [c["id"] for c in mine["categories"]] == [c["id"] for c in bop["categories"]]
         total += len(bop["annotations"])
         for a, b in zip(mine["annotations"], bop["annotations"], strict=False):
@@ -244,22 +245,30 @@ def compare_gt_coco(ours_root: Path, theirs_root: Path, split: str) -> None:
                   "in calc_gt_coco's")
     print(f"calc_gt_coco.py --use_all_gt on {split} vs our scene_gt_coco.json: {total} annotations, masks equal "
           f"{same_masks}/{total}, id/image/category/bbox/area/iscrowd/ignore equal {same_fields}/{total}; images "
-          f"{'equal' if images_equal else 'DIFFER'}, category ids {'equal' if categories_equal else 'DIFFER'}")
+          f"{'equal but for date_captured' if images_equal else 'DIFFER'}, category ids "
+          f"{'equal' if categories_equal else 'DIFFER'}")
 
 
 def compare_renders(root: Path, split: str, npz: Path, what: str) -> None:
-    """The vispy silhouettes against our masks (amodal mask/; for a pack also mask_visib/), its depth against
-    our depth where the instance is visible, and its RGB against ours (per-pixel grey correlation)."""
+    """The vispy silhouettes against our amodal masks and against the independent rasteriser with the
+    principal point moved by half a pixel (OpenGL's pixel centres), its depth against our depth where the
+    instance is visible, and its RGB against ours (per-pixel grey correlation)."""
     layout = bop_io.DatasetLayout(root, split)
     rendered = np.load(npz)
-    ious, depth_errors, correlations = [], [], {}
-    for scene_id, im_id, gt_id, gt, _, _ in instances(layout):
+    models = {}
+    ious, shifted_ious, depth_errors, correlations = [], [], [], {}
+    for scene_id, im_id, gt_id, gt, _, K in instances(layout):
         key = f"{scene_id}_{im_id}_{gt_id}"
         silhouette = rendered[f"depth_{key}"] > 0
         full = bop_io.read_mask(layout.mask_path(scene_id, im_id, gt_id))
         visib = bop_io.read_mask(layout.mask_visib_path(scene_id, im_id, gt_id))
         if full.sum() > 50:
             ious.append(iou(silhouette, full))
+            K_half = np.array(K, np.float64)
+            K_half[:2, 2] -= 0.5
+            model = models.setdefault(gt["obj_id"], load_model(layout, gt["obj_id"]))
+            shifted_ious.append(iou(silhouette, rasterise_depth(*model, K_half, gt["cam_R_m2c"], gt["cam_t_m2c"],
+                                                                full.shape) > 0))
         scale = bop_io.load_scene_camera(layout.scene_camera_path(scene_id))[im_id]["depth_scale"]
         depth = bop_io.read_depth(layout.depth_path(scene_id, im_id), scale)
         both = visib & silhouette & (depth > 0)
@@ -270,7 +279,8 @@ def compare_renders(root: Path, split: str, npz: Path, what: str) -> None:
         if both.sum() > 50 and grey[both].std() > 0 and ours[both].std() > 0:
             correlations.setdefault(gt["obj_id"], []).append(np.corrcoef(grey[both], ours[both])[0, 1])
     print(f"vispy renderer on {what}: silhouette vs our amodal mask IoU min {min(ious):.4f}, median "
-          f"{np.median(ious):.4f} ({len(ious)} instances); depth vs ours where visible: median |diff| "
+          f"{np.median(ious):.4f} ({len(ious)} instances); vs the model rasterised with cx, cy - 0.5 px: IoU min "
+          f"{min(shifted_ious):.4f}, median {np.median(shifted_ious):.4f}; depth vs ours where visible: median |diff| "
           f"{np.median(depth_errors):.2f} mm (worst instance {max(depth_errors):.2f} mm); rgb vs ours, grey "
           "correlation per object (median over views): " + ", ".join(
               f"obj {k} {np.median(v):.3f}" for k, v in sorted(correlations.items())))
@@ -357,9 +367,11 @@ def main(argv: list[str] | None = None) -> None:
     shutil.rmtree(boptk, ignore_errors=True)
     boptk.mkdir()
 
-    with Stage(f"render {args.images} images (cached)"):
+    cached = "reused from WORK" if (work / "tabletop-close").exists() else "rendered"
+    with Stage(f"dataset: {args.images} images, {args.samples} samples ({cached})"):
         dataset = render_dataset(work, args.images, args.samples)
-    with Stage(f"onboard {len(PACK_OBJECTS)} models x {args.views} views (cached)"):
+    cached = "reused from WORK" if (work / f"pack-{args.views}").exists() else "onboarded"
+    with Stage(f"pack: {len(PACK_OBJECTS)} models x {args.views} views ({cached})"):
         pack = onboard_pack(work, dataset, args.views)
     with Stage("independent rasteriser checks"):
         independent_checks(dataset)
