@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import trimesh
 from pack_checks import load_model, load_view, rasterise, surface_distances, surface_tree, vertex_depth_bound
+from PIL import Image
 from raster import iou
 
 from blender_addon.core import camera
@@ -83,7 +84,11 @@ def test_textured_hope_model_renders_its_label_colours(shared_real, tmp_path):
     red = (pixels[:, 0] > 120) & (pixels[:, 0] > pixels[:, 2] + 50)
     yellow = (pixels[:, 0] > 100) & (pixels[:, 1] > 80) & (pixels[:, 2] < pixels[:, 1] - 40)
     assert red.mean() > 0.01 and yellow.mean() > 0.002  # the label's red and yellow print
-    colours = load_model(pack, 1).visual.vertex_colors[:, :3].astype(float)  # texture sampled into the copy
+    # the copy keeps the texture, as BOP models (texture_u/v and the PNG beside), not vertex colours
+    texture = np.asarray(Image.open(pack / "models" / "obj_000001.png").convert("RGB")).astype(int)
+    source = np.asarray(Image.open(shared_real / "cnos_demo" / "hope_000002.png").convert("RGB")).astype(int)
+    assert texture.shape == source.shape and np.abs(texture - source).max() <= 1
+    colours = load_model(pack, 1).visual.to_color().vertex_colors[:, :3].astype(float)  # texture at each UV
     assert colours.std(axis=0).min() > 10
 
 
