@@ -29,7 +29,6 @@ Usage: python benchmarks/bop_conformance.py [--work DIR] [--images 3] [--samples
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import json
 import os
@@ -376,8 +375,7 @@ def main(argv: list[str] | None = None) -> None:
     with Stage("independent rasteriser checks"):
         independent_checks(dataset)
     with Stage(f"bank + cnos infer-bop ({args.proposals}) + cnos eval x{len(EVALUATIONS)}"):
-        with contextlib.redirect_stderr(open(os.devnull, "w")):
-            _, results, ours = infer_and_evaluate(dataset, pack, boptk, args.proposals)
+        _, results, ours = infer_and_evaluate(dataset, pack, boptk, args.proposals)
     if args.bop_toolkit:
         bop_toolkit_checks(args, dataset, pack, boptk, results, ours)
     else:
