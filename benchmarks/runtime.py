@@ -119,6 +119,7 @@ def descriptor_timings(image: np.ndarray, repeats: int, device: str) -> None:
     torch.set_num_threads(threads)
     descriptor = build_descriptor("dinov2_vits14", weights=RANDOM_WEIGHTS, device=device)
     reference = row("descriptors, float32, chunk 16", lambda: descriptor(crops))
+    roofline(descriptor, crops, repeats)
     descriptor.chunk_size = 32
     row("descriptors, float32, chunk 32", lambda: descriptor(crops))
     descriptor.chunk_size = 16
@@ -130,6 +131,26 @@ def descriptor_timings(image: np.ndarray, repeats: int, device: str) -> None:
     half = row("descriptors, --half", lambda: descriptor(crops))
     print(f"{'':<44}largest difference {float((half - reference).abs().max()):.1e}, smallest cosine "
           f"{float((half * reference).sum(dim=1).min()):.5f}")
+
+
+def roofline(descriptor, crops: torch.Tensor, repeats: int) -> None:
+    """How close the float32 network runs to this CPU's matrix-multiply rate: the ceiling of any speed-up
+    that keeps its outputs (the reference runs the same network, so crops + descriptors cannot beat it by
+    more than this, whatever the crops cost)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with torch.inference_mode(), FlopCounterMode(display=False) as counter:
+        descriptor.model(crops[:1].to(descriptor.device))
+    flops_per_crop = counter.get_total_flops()
+    _, network_cpu, load, _ = timed(lambda: descriptor(crops), repeats)
+    tokens = 16 * (descriptor.input_size // descriptor.patch_size) ** 2 + 16  # one chunk of 16 crops
+    left, right = torch.randn(tokens, descriptor.dim), torch.randn(descriptor.dim, 4 * descriptor.dim)
+    _, gemm_cpu, _, _ = timed(lambda: [left @ right for _ in range(10)], repeats)
+    network_rate = flops_per_crop * len(crops) / network_cpu / 1e9
+    gemm_rate = 2 * tokens * descriptor.dim * 4 * descriptor.dim * 10 / gemm_cpu / 1e9
+    print(f"{'':<44}{flops_per_crop / 1e9:.1f} GFLOP per crop: {network_rate:.0f} GFLOP per CPU-s, "
+          f"{network_rate / gemm_rate:.0%} of this CPU's float32 matrix multiply ({gemm_rate:.0f} GFLOP per "
+          f"CPU-s, the MLP's shape), load {load:.1f}")
 
 
 def matching_timings(repeats: int, device: str) -> None:
