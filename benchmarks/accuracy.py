@@ -204,6 +204,8 @@ def scoring_rows(work: Path, scene: str, bank, descriptor, args) -> list[tuple]:
         proposed, walls, cpus = {}, [], []
         for (scene_id, im_id), (image, depth, K) in frames.items():
             wall, cpu = time.perf_counter(), time.process_time()
+            if bank.preprocess_config.geometry == "cnos":  # the image the segmenter gives its proposer
+                image = reference_round_trip(image)
             proposed[scene_id, im_id] = proposer(image, depth=depth, K=K, scene_id=scene_id, image_id=im_id)
             walls.append(time.perf_counter() - wall)
             cpus.append(time.process_time() - cpu)
@@ -280,7 +282,8 @@ def real_table(work: Path, args) -> None:
         wall, cpu = time.perf_counter(), time.process_time()
         detections = segmenter.segment(image, depth=depth, K=K)
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-        proposals = proposer(image, depth=depth, K=K)
+        proposals = proposer(reference_round_trip(image) if bank.preprocess_config.geometry == "cnos" else image,
+                             depth=depth, K=K)
         best = float(mask_ious(proposals.masks, reference).max()) if len(proposals) else 0.0
         ours = detections.obj_ids == LM_OBJ_ID
         if ours.any():
