@@ -1,11 +1,13 @@
 """infer-bop on Ray (a real local Ray runtime, no mocks) and per-image checkpoints with --resume.
 
-One Ray runtime (2 CPUs) serves the whole module; the serial run is the reference every Ray run must equal.
+One Ray runtime (2 CPUs) serves the whole module; the serial run (with overlays) is the reference every Ray
+run must equal, results and overlay files alike.
 """
 
 import argparse
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -18,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from synthetic_bop import write_test_split, write_train_pbr
+from synthetic_bop import write_image, write_test_split, write_train_pbr
 
 from cnos_runtime import bop_io
 from cnos_runtime.bank import build_bank, save_bank
@@ -74,12 +76,28 @@ def assert_same_results(results: list[dict], reference: list[dict]) -> None:
         assert got["score"] == pytest.approx(want["score"], abs=1e-6)
 
 
+def overlay_files(folder: Path) -> dict[str, bytes]:
+    return {path.name: path.read_bytes() for path in sorted(folder.iterdir())}
+
+
 @pytest.fixture(scope="module")
-def serial(dataset_and_bank, tmp_path_factory):
+def serial_run(dataset_and_bank, tmp_path_factory):
     root, bank = dataset_and_bank
     out = tmp_path_factory.mktemp("serial")
-    assert infer(root, bank, out) == 0
-    return load_results(out)
+    assert infer(root, bank, out, "--vis", out / "vis", "--vis-threshold", "0") == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def serial(serial_run):
+    return load_results(serial_run)
+
+
+@pytest.fixture(scope="module")
+def serial_overlays(serial_run):
+    overlays = overlay_files(serial_run / "vis")
+    assert sorted(overlays) == [f"000000_{im_id:06d}.png" for im_id in range(IMAGES)]
+    return overlays
 
 
 @pytest.fixture(scope="module")
@@ -124,15 +142,50 @@ def test_without_resume_checkpoints_are_discarded_and_other_settings_are_refused
     with pytest.raises(CnosError, match=r"other settings \(threshold\); run without --resume"):
         infer(root, bank, tmp_path, "--resume", "--threshold", "0.3")
     assert len(list(checkpoints.folder.glob("0*.json"))) == 3  # refused, nothing deleted
+    with pytest.raises(CnosError, match=r"other settings \(overlays\); run without --resume"):
+        infer(root, bank, tmp_path, "--resume", "--vis", tmp_path / "vis")  # images 0-2 have no overlay
+    assert len(list(checkpoints.folder.glob("0*.json"))) == 3 and not (tmp_path / "vis").exists()
     assert infer(root, bank, tmp_path) == 0
     assert_same_results(load_results(tmp_path), serial)  # the marker is gone: everything recomputed
 
 
-def test_ray_actor_pool_equals_the_serial_run(local_ray, dataset_and_bank, serial, tmp_path):
+def test_ray_actor_pool_equals_the_serial_run(local_ray, dataset_and_bank, serial, serial_overlays, tmp_path):
     root, bank = dataset_and_bank
-    assert infer(root, bank, tmp_path, "--ray", "--workers", "2") == 0
+    assert infer(root, bank, tmp_path, "--ray", "--workers", "2", "--vis", tmp_path / "vis", "--vis-threshold",
+                 "0") == 0
     assert_same_results(load_results(tmp_path), serial)
+    assert overlay_files(tmp_path / "vis") == serial_overlays  # the same files, byte for byte
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([RESULTS, Path(RESULTS).stem + ".timings.json",
+                                                                 "vis"])  # no checkpoints or staging left
     assert local_ray.is_initialized()  # the test's session is used, not shut down
+
+
+@pytest.mark.parametrize("mode", ["serial", "ray"])
+def test_a_failed_run_publishes_no_overlay_and_resume_publishes_the_whole_set(
+        mode, request, dataset_and_bank, serial, serial_overlays, tmp_path):
+    """Image 5's mask is broken: the run fails on it and publishes no overlay, whatever the other images did;
+    once it is mended, --resume segments only the images not checkpointed and publishes every overlay once."""
+    root, bank = dataset_and_bank
+    ray_args = ("--ray", "--workers", "2") if mode == "ray" else ()
+    if ray_args:
+        request.getfixturevalue("local_ray")
+    data, out, vis = tmp_path / "synth", tmp_path / "out", tmp_path / "vis"
+    shutil.copytree(root, data)
+    mask = bop_io.DatasetLayout(data).mask_visib_path(0, 5, 0)
+    good = mask.read_bytes()
+    write_image(mask, np.zeros((4, 4), np.uint8))
+    with pytest.raises(CnosError, match=rf"{re.escape(str(mask))}: mask is 4x4 but the image is"):
+        infer(data, bank, out, *ray_args, "--vis", vis, "--vis-threshold", "0")
+    assert not vis.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+    done = sorted(p.name for p in (out / f".{RESULTS}.parts").glob("0*.json"))
+    assert done and "000000_000005.json" not in done  # some images were checkpointed before the failure
+    mask.write_bytes(good)
+    assert infer(data, bank, out, *ray_args, "--vis", vis, "--vis-threshold", "0", "--resume") == 0
+    timings = json.loads((out / RESULTS).with_suffix(".timings.json").read_text())
+    assert [t["image_id"] for t in timings] == list(range(IMAGES))
+    assert_same_results(load_results(out), serial)
+    assert overlay_files(vis) == serial_overlays
+    assert sorted(p.name for p in out.iterdir()) == sorted([RESULTS, Path(RESULTS).stem + ".timings.json"])
 
 
 def actor_pids() -> list[int]:
@@ -149,9 +202,10 @@ def actor_pids() -> list[int]:
 
 @pytest.mark.slow
 def test_a_killed_worker_has_its_images_retried_and_the_results_equal_the_serial_run(
-        local_ray, dataset_and_bank, serial, tmp_path):
+        local_ray, dataset_and_bank, serial, serial_overlays, tmp_path):
     root, bank = dataset_and_bank
-    args = infer_args(root, bank, tmp_path, "--ray", "--workers", "2")
+    args = infer_args(root, bank, tmp_path, "--ray", "--workers", "2", "--vis", tmp_path / "vis",
+                      "--vis-threshold", "0")
     parts = tmp_path / f".{RESULTS}.parts"
     outcome = {}
     thread = threading.Thread(target=lambda: outcome.setdefault("code", infer_command.run(args)))
@@ -172,6 +226,7 @@ def test_a_killed_worker_has_its_images_retried_and_the_results_equal_the_serial
     assert_same_results(results, serial)
     pairs = [(r["image_id"], r["category_id"], r["score"]) for r in results]
     assert len(pairs) == len(set(pairs))  # no image counted twice
+    assert overlay_files(tmp_path / "vis") == serial_overlays
 
 
 def test_ray_without_the_extra_is_a_one_line_error(dataset_and_bank, tmp_path):
