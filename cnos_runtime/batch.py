@@ -1,7 +1,9 @@
 """Segment a list of images with one Segmenter: BOP results entries, per-image timings and optional overlays.
 
 `cnos segment` (images given on the command line) and `cnos infer-bop` (a dataset's target images) both run
-this loop; only the way they name their images differs.
+this loop (infer-bop --ray runs segment_job on Ray actors); only the way they name their images differs. Each
+image's overlay travels in its result and is staged (OverlayStage) until the run is done, then published into
+the --vis folder together.
 """
 
 from __future__ import annotations
@@ -9,19 +11,21 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
+from .atomic import default_mode, write_bytes_atomic
 from .bop_io import read_depth, save_json_atomic
 from .config import OverlayConfig
 from .depth import naming
 from .errors import CnosError
 from .images import load_rgb
-from .overlay import save_overlay
+from .overlay import encode_overlay
 from .results import detection_entries, write_results_atomic
 
 
@@ -41,12 +45,15 @@ class ImageJob:
 
 @dataclass
 class ImageResult:
-    """What one image contributes: its BOP results entries and its timing record."""
+    """What one image contributes: its BOP results entries, its timing record and, when overlays are drawn,
+    its overlay (PNG bytes) with the file name it gets (without .png)."""
 
     scene_id: int
     image_id: int
     entries: list[dict]
     timing: dict
+    overlay_name: str = ""
+    overlay: bytes | None = None
 
 
 @dataclass
@@ -61,11 +68,57 @@ class BatchRun:
         self.timings.append(result.timing)
 
 
-def segment_job(segmenter, job: ImageJob, pass_image_ids: bool = False, vis_dir: Path | None = None,
-                verbose: bool = False, overlay: OverlayConfig = OverlayConfig()) -> ImageResult:
+class OverlayStage:
+    """A hidden folder holding a run's overlays until the run is done; `publish` then puts them all into the
+    --vis folder together, so a failed or stopped run publishes none. Each staged file is written atomically."""
+
+    def __init__(self, folder: Path):
+        self.folder = Path(folder)
+
+    def add(self, result: ImageResult) -> None:
+        """Stage the result's overlay (a retried image replaces its own file)."""
+        if result.overlay is not None:
+            write_bytes_atomic(self.folder / f"{result.overlay_name}.png", result.overlay)
+
+    def publish(self, vis_dir: Path) -> None:
+        """Copy the staged overlays into `vis_dir` (on any filesystem): into a hidden sibling first, renamed
+        into place in one step when `vis_dir` is new, else moved in file by file, each atomically. The stage is
+        kept (its owner removes it), so publishing again after a stop gives the same set."""
+        vis_dir = Path(vis_dir)
+        vis_dir.parent.mkdir(parents=True, exist_ok=True)
+        copy = Path(tempfile.mkdtemp(prefix=f".{vis_dir.name}.partial-", dir=vis_dir.parent))
+        try:
+            for staged in sorted(self.folder.glob("*.png")):
+                shutil.copyfile(staged, copy / staged.name)
+            if not os.path.lexists(vis_dir):
+                os.chmod(copy, default_mode(directory=True))
+                os.rename(copy, vis_dir)
+                return
+            for staged in sorted(copy.iterdir()):
+                os.replace(staged, vis_dir / staged.name)
+        finally:
+            shutil.rmtree(copy, ignore_errors=True)
+
+
+@contextmanager
+def staged_overlays(vis_dir: Path) -> Iterator[OverlayStage]:
+    """An OverlayStage in a hidden sibling of `vis_dir`, published into it if the block succeeds and removed
+    in any case."""
+    vis_dir = Path(vis_dir)
+    vis_dir.parent.mkdir(parents=True, exist_ok=True)
+    stage = OverlayStage(Path(tempfile.mkdtemp(prefix=f".{vis_dir.name}.staged-", dir=vis_dir.parent)))
+    try:
+        yield stage
+        stage.publish(vis_dir)
+    finally:
+        shutil.rmtree(stage.folder, ignore_errors=True)
+
+
+def segment_job(segmenter, job: ImageJob, pass_image_ids: bool = False, overlay: OverlayConfig | None = None,
+                verbose: bool = False) -> ImageResult:
     """Segment one job's image; `pass_image_ids` gives the proposer the ids (the `gt` proposer needs them),
-    `verbose` prints the image's stage timings, the overlay in `vis_dir` draws what `overlay` selects with the
-    bank's object names."""
+    `verbose` prints the image's stage timings; with `overlay`, the result carries the overlay drawing what it
+    selects with the bank's object names."""
     image = load_rgb(job.path)
     context = {"scene_id": job.scene_id, "image_id": job.image_id} if pass_image_ids else {}
     if job.depth_path is not None:
@@ -75,46 +128,25 @@ def segment_job(segmenter, job: ImageJob, pass_image_ids: bool = False, vis_dir:
     if verbose:
         stages = ", ".join(f"{stage} {seconds:.3f} s" for stage, seconds in detections.timings.items())
         tqdm.write(f"{job.path}: {len(detections)} detections; {stages}")
-    if vis_dir is not None:
-        save_overlay(Path(vis_dir) / f"{job.overlay_name}.png", image, detections, segmenter.bank.obj_names, overlay)
+    png = None if overlay is None else encode_overlay(image, detections, segmenter.bank.obj_names, overlay, job.path)
     timing = {"image": str(job.path), "scene_id": job.scene_id, "image_id": job.image_id,
               "detections": len(detections), **detections.timings, "time": detections.seconds}
-    return ImageResult(job.scene_id, job.image_id, detection_entries(detections, job.scene_id, job.image_id), timing)
+    return ImageResult(job.scene_id, job.image_id, detection_entries(detections, job.scene_id, job.image_id), timing,
+                       job.overlay_name, png)
 
 
-def segment_images(segmenter, jobs: list[ImageJob], pass_image_ids: bool = False, vis_dir: Path | None = None,
-                   desc: str = "segment", verbose: bool = False, progress: bool = True,
-                   on_result: Callable[[ImageResult], None] | None = None, already_done: int = 0,
-                   overlay: OverlayConfig = OverlayConfig()) -> BatchRun:
+def segment_images(segmenter, jobs: list[ImageJob], pass_image_ids: bool = False,
+                   overlay: OverlayConfig | None = None, desc: str = "segment", verbose: bool = False,
+                   progress: bool = True, on_result: Callable[[ImageResult], None] | None = None,
+                   already_done: int = 0) -> BatchRun:
     """Segment each job's image in this process (see segment_job); `on_result` is called with each image's
-    result as it finishes (infer-bop checkpoints it), the bar starts at `already_done` (images resumed). The
-    overlays go into `vis_dir` all together once every image is done: a failure on any image leaves none of
-    them; they draw what `overlay` selects. Check the images first (`check_images`)."""
-    if vis_dir is None:
-        return _segment(segmenter, jobs, pass_image_ids, None, desc, verbose, progress, on_result, already_done,
-                        overlay)
-    vis_dir = Path(vis_dir)
-    vis_dir.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{vis_dir.name}.partial-", dir=vis_dir.parent))
-    try:
-        run = _segment(segmenter, jobs, pass_image_ids, staging, desc, verbose, progress, on_result, already_done,
-                       overlay)
-        vis_dir.mkdir(exist_ok=True)
-        for staged in sorted(staging.iterdir()):
-            os.replace(staged, vis_dir / staged.name)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
-    return run
-
-
-def _segment(segmenter, jobs: list[ImageJob], pass_image_ids: bool, overlay_dir: Path | None, desc: str,
-             verbose: bool, progress: bool, on_result: Callable[[ImageResult], None] | None,
-             already_done: int, overlay: OverlayConfig) -> BatchRun:
+    result as it finishes (infer-bop checkpoints it, with its overlay; an OverlayStage stages the overlay),
+    the bar starts at `already_done` (images resumed). Check the images first (`check_images`)."""
     run = BatchRun()
     with tqdm(total=already_done + len(jobs), initial=already_done, desc=desc, unit="image",
               disable=not progress) as bar:
         for job in jobs:
-            result = segment_job(segmenter, job, pass_image_ids, overlay_dir, verbose, overlay)
+            result = segment_job(segmenter, job, pass_image_ids, overlay, verbose)
             if on_result is not None:
                 on_result(result)
             run.add(result)

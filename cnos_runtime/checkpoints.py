@@ -4,6 +4,9 @@ Each finished image is one JSON file (written atomically) in a hidden folder nex
 folder also holds the run's settings, and `--resume` refuses checkpoints made with other settings. At the end
 the checkpoints are merged, in (scene_id, im_id) order, into the results file and the folder is removed.
 An image written twice (a retried worker) overwrites its own file, so no image is ever counted twice.
+With overlays, each image's overlay is staged in the folder's `overlays/` (an OverlayStage) before its
+checkpoint is written, so every checkpointed image has its overlay, and a resumed run publishes the overlays
+of every image, those of the stopped run included.
 """
 
 from __future__ import annotations
@@ -11,7 +14,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from .batch import BatchRun, ImageResult
+from .batch import BatchRun, ImageResult, OverlayStage
 from .bop_io import load_json, save_json_atomic
 from .errors import CnosError
 
@@ -24,6 +27,7 @@ class Checkpoints:
     def __init__(self, results_path: Path, settings: dict, resume: bool = False):
         results_path = Path(results_path)
         self.folder = results_path.parent / f".{results_path.name}.parts"
+        self.overlays = OverlayStage(self.folder / "overlays")
         settings_path = self.folder / SETTINGS_FILE
         if resume and settings_path.is_file():
             previous = load_json(settings_path)
@@ -42,6 +46,8 @@ class Checkpoints:
         return self.path(scene_id, im_id).is_file()
 
     def save(self, result: ImageResult) -> None:
+        """Stage the image's overlay (if any), then write its checkpoint."""
+        self.overlays.add(result)
         save_json_atomic(self.path(result.scene_id, result.image_id),
                          {"entries": result.entries, "timing": result.timing}, indent=None)
 

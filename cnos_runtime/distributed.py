@@ -1,7 +1,8 @@
 """Segmenting images on Ray: a pool of actors, each building its Segmenter (bank, descriptor, proposer) once.
 
-The driver hands out image jobs, receives each image's result as it is done, passes it on (infer-bop
-checkpoints it) and feeds the one progress bar. An actor whose process dies is restarted by Ray and its
+The driver hands out image jobs, receives each image's result (its BOP entries and, with overlays, its
+overlay PNG) as it is done, passes it on (infer-bop checkpoints and stages it, as for a serial run) and feeds
+the one progress bar. Actors write no files. An actor whose process dies is restarted by Ray and its
 unfinished calls are retried there; results are keyed by image, so a retried image replaces its own
 checkpoint and is never counted twice. Ray is imported lazily: without the `distributed` extra only `--ray`
 fails, with a one-line error.
@@ -11,7 +12,6 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from pathlib import Path
 
 from tqdm import tqdm
 
@@ -59,29 +59,29 @@ def ray_session(address: str) -> Iterator[object]:
 
 class SegmenterWorker:
     """One Ray actor: builds its segmenter on its first image (so that a bad bank or weights file comes back as
-    that error, not as a dead actor), then segments the images it is given, as jobs made by `make_jobs`."""
+    that error, not as a dead actor), then segments the images it is given, as jobs made by `make_jobs`, with
+    their overlays if `overlay` is given."""
 
     def __init__(self, make_segmenter: Callable[[], object], make_jobs: MakeJobs, pass_image_ids: bool,
-                 vis_dir: Path | None, overlay: OverlayConfig):
+                 overlay: OverlayConfig | None):
         self.make_segmenter, self.make_jobs, self.segmenter = make_segmenter, make_jobs, None
-        self.pass_image_ids, self.vis_dir, self.overlay = pass_image_ids, vis_dir, overlay
+        self.pass_image_ids, self.overlay = pass_image_ids, overlay
 
     def segment(self, image: tuple[int, int]) -> ImageResult:
         if self.segmenter is None:
             fix_mmap_threshold()  # as the `cnos` entry point does
             self.segmenter = self.make_segmenter()
         (job,) = self.make_jobs(self.segmenter, images=[image])
-        return segment_job(self.segmenter, job, self.pass_image_ids, self.vis_dir, overlay=self.overlay)
+        return segment_job(self.segmenter, job, self.pass_image_ids, self.overlay)
 
 
 def segment_images_ray(make_segmenter: Callable[[], object], make_jobs: MakeJobs, images: list[tuple[int, int]],
                        on_result: Callable[[ImageResult], None], address: str = LOCAL, workers: int | None = None,
-                       gpus_per_worker: float = 0.0, pass_image_ids: bool = False, vis_dir: Path | None = None,
-                       desc: str = "segment", already_done: int = 0,
-                       overlay: OverlayConfig = OverlayConfig()) -> None:
+                       gpus_per_worker: float = 0.0, pass_image_ids: bool = False,
+                       overlay: OverlayConfig | None = None, desc: str = "segment", already_done: int = 0) -> None:
     """Segment the (scene_id, im_id) images on `workers` Ray actors (default: one per cluster CPU), each holding
-    `gpus_per_worker` of a GPU and calling `make_segmenter` once; `on_result` gets each image's result, in the
-    order they finish."""
+    `gpus_per_worker` of a GPU and calling `make_segmenter` once; `on_result` gets each image's result (with
+    its overlay if `overlay` is given), in the order they finish."""
     if workers is not None and workers < 1:
         raise CnosError(f"--workers must be >= 1, got {workers}")
     if gpus_per_worker < 0:
@@ -93,7 +93,7 @@ def segment_images_ray(make_segmenter: Callable[[], object], make_jobs: MakeJobs
         count = min(workers or max(1, int(ray.cluster_resources().get("CPU", 1))), len(images))
         actor_class = ray.remote(SegmenterWorker).options(
             num_cpus=1, num_gpus=gpus_per_worker, max_restarts=ACTOR_RESTARTS, max_task_retries=ACTOR_RESTARTS)
-        actors = [actor_class.remote(make_segmenter, make_jobs, pass_image_ids, vis_dir, overlay) for _ in range(count)]
+        actors = [actor_class.remote(make_segmenter, make_jobs, pass_image_ids, overlay) for _ in range(count)]
         pool = ray.util.ActorPool(actors)
         try:
             for result in pool.map_unordered(lambda actor, image: actor.segment.remote(image), images):

@@ -126,13 +126,17 @@ def draw_legend(canvas: np.ndarray, entries: list[tuple[int, str]], scale: float
                     thickness, cv2.LINE_AA)
 
 
-def save_overlay(path: str | Path, image: np.ndarray, detections, names: dict[int, str] | None = None,
-                 config: OverlayConfig = OverlayConfig()) -> Path:
-    """Write the overlay as PNG through a temporary sibling file renamed into place."""
-    path = Path(path)
+def encode_overlay(image: np.ndarray, detections, names: dict[int, str] | None = None,
+                   config: OverlayConfig = OverlayConfig(), source: str | Path = "image") -> bytes:
+    """The overlay as PNG bytes; `source` names the image in the error."""
     ok, encoded = cv2.imencode(".png", cv2.cvtColor(draw_overlay(image, detections, names, config),
                                                     cv2.COLOR_RGB2BGR))
     if not ok:
-        raise CnosError(f"{path}: could not encode the overlay as PNG")
-    write_bytes_atomic(path, encoded.tobytes())
-    return path
+        raise CnosError(f"{source}: could not encode the overlay as PNG")
+    return encoded.tobytes()
+
+
+def save_overlay(path: str | Path, image: np.ndarray, detections, names: dict[int, str] | None = None,
+                 config: OverlayConfig = OverlayConfig()) -> Path:
+    """Write the overlay as PNG through a temporary sibling file renamed into place."""
+    return write_bytes_atomic(path, encode_overlay(image, detections, names, config, path))

@@ -3,13 +3,16 @@
 Only the images named in the targets file are processed, with a progress bar; `--proposals gt` uses the
 dataset's visible masks as proposals, to measure the matching stage alone. When the scoring (`--scoring sam6d`)
 or the proposer uses depth, each image's depth PNG and scene_camera.json entry are read from the dataset.
-Each image's results are checkpointed as it finishes (`--resume` skips those) and merged into the results file
-at the end. `--ray` spreads the images over a pool of Ray actors, on this machine or on a cluster.
+Each image's results (and overlay, with --vis) are checkpointed as it finishes (`--resume` skips those); at the
+end the overlays are published into --vis together and the results merged into the results file. `--ray`
+spreads the images over a pool of Ray actors, on this machine or on a cluster; they send the results and
+overlays back to this process, which checkpoints and publishes them as a serial run does.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 from pathlib import Path
 
@@ -63,7 +66,8 @@ def checkpoint_settings(args: argparse.Namespace) -> dict:
             "proposals": args.proposals, "sam_model": args.sam_model, "proposer_weights": args.proposer_weights,
             "descriptor": args.descriptor, "descriptor_weights": args.descriptor_weights,
             "threshold": args.threshold, "max_dets": args.max_dets, "aggregation": args.aggregation,
-            "scoring": args.scoring, "sensor": args.sensor}
+            "scoring": args.scoring, "sensor": args.sensor,
+            "overlays": None if args.vis is None else dataclasses.asdict(overlay_from_args(args))}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -81,11 +85,11 @@ def run(args: argparse.Namespace) -> int:
     checkpoints = Checkpoints(out, checkpoint_settings(args), resume=args.resume)
     todo = [(scene_id, im_id) for scene_id, im_id in images if not checkpoints.is_done(scene_id, im_id)]
     gt, desc, resumed = args.proposals == "gt", f"infer {layout.name}/{layout.split}", len(images) - len(todo)
+    overlay = None if args.vis is None else overlay_from_args(args)
     if args.ray is None:
         segmenter = dataset_segmenter(args, layout)
-        segment_images(segmenter, segmenter_jobs(segmenter, layout, todo), pass_image_ids=gt, vis_dir=args.vis,
-                       desc=desc, verbose=args.verbose, on_result=checkpoints.save, already_done=resumed,
-                       overlay=overlay_from_args(args))
+        segment_images(segmenter, segmenter_jobs(segmenter, layout, todo), pass_image_ids=gt, overlay=overlay,
+                       desc=desc, verbose=args.verbose, on_result=checkpoints.save, already_done=resumed)
     else:
         from ..distributed import segment_images_ray
 
@@ -95,9 +99,10 @@ def run(args: argparse.Namespace) -> int:
         segment_images_ray(functools.partial(dataset_segmenter, args, layout),
                            functools.partial(segmenter_jobs, layout=layout), todo, checkpoints.save,
                            address=args.ray, workers=args.workers, gpus_per_worker=args.gpus_per_worker,
-                           pass_image_ids=gt, vis_dir=args.vis, desc=desc, already_done=resumed,
-                           overlay=overlay_from_args(args))
+                           pass_image_ids=gt, overlay=overlay, desc=desc, already_done=resumed)
     result = checkpoints.collect(images)
+    if args.vis is not None:
+        checkpoints.overlays.publish(args.vis)
     write_batch_results(result, out)
     checkpoints.remove()
     print(f"{out}: {len(result.entries)} detections in {len(images)} target images")

@@ -67,7 +67,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..bank import load_bank
-    from ..batch import segment_images, write_batch_results
+    from ..batch import segment_images, staged_overlays, write_batch_results
     from ..images import check_images
 
     check_outputs(args.out, args.vis)
@@ -76,8 +76,12 @@ def run(args: argparse.Namespace) -> int:
     segmenter = segmenter_from_args(args, load_bank(args.bank, expected_descriptor=args.descriptor))
     if segmenter.needs_depth and args.depth is None:
         raise CnosError(f"--proposals {args.proposals} needs depth: add --depth D.png ... --camera CAM.json")
-    result = segment_images(segmenter, jobs, vis_dir=args.vis, verbose=args.verbose,
-                            overlay=overlay_from_args(args))
+    if args.vis is None:
+        result = segment_images(segmenter, jobs, verbose=args.verbose)
+    else:
+        with staged_overlays(args.vis) as stage:
+            result = segment_images(segmenter, jobs, verbose=args.verbose, overlay=overlay_from_args(args),
+                                    on_result=stage.add)
     write_batch_results(result, args.out)
     print(f"{args.out}: {len(result.entries)} detections in {len(args.images)} images")
     return 0

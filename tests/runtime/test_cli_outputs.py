@@ -12,6 +12,7 @@ from cnos_runtime.bank import load_bank
 from cnos_runtime.cli import main
 from cnos_runtime.commands import infer_bop, segment
 from cnos_runtime.commands.segment import image_jobs
+from cnos_runtime.config import OverlayConfig
 from cnos_runtime.segmenter import build_segmenter
 
 
@@ -66,12 +67,23 @@ def test_overlays_are_written_only_when_every_image_succeeds(bank_file, images, 
 
     segmenter.segment = fail_on_second
     jobs = image_jobs([images[0], images[0]])
-    with pytest.raises(RuntimeError, match="second image"):
-        batch.segment_images(segmenter, jobs, vis_dir=tmp_path / "vis", progress=False)
+    with pytest.raises(RuntimeError, match="second image"), batch.staged_overlays(tmp_path / "vis") as stage:
+        batch.segment_images(segmenter, jobs, overlay=OverlayConfig(), on_result=stage.add, progress=False)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png", "bad.png"]  # no overlay, no staging folder
     segmenter.segment = real_segment
-    batch.segment_images(segmenter, jobs, vis_dir=tmp_path / "vis", progress=False)
+    with batch.staged_overlays(tmp_path / "vis") as stage:
+        batch.segment_images(segmenter, jobs, overlay=OverlayConfig(), on_result=stage.add, progress=False)
     assert sorted(p.name for p in (tmp_path / "vis").iterdir()) == ["a.png", "a_1.png"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png", "bad.png", "vis"]
+    first = (tmp_path / "vis" / "a.png").read_bytes()
+    (tmp_path / "vis" / "a.png").write_bytes(b"stale")
+    (tmp_path / "vis" / "other.png").write_bytes(b"kept")
+    with batch.staged_overlays(tmp_path / "vis") as stage:  # into an existing folder: file by file
+        batch.segment_images(segmenter, jobs, overlay=OverlayConfig(), on_result=stage.add, progress=False)
+    assert sorted(p.name for p in (tmp_path / "vis").iterdir()) == ["a.png", "a_1.png", "other.png"]
+    assert (tmp_path / "vis" / "a.png").read_bytes() == first
+    assert (tmp_path / "vis" / "other.png").read_bytes() == b"kept"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png", "bad.png", "vis"]
 
 
 def commands(tmp_path, bank_file, image, out):
