@@ -57,6 +57,14 @@ def ray_session(address: str) -> Iterator[object]:
         ray.shutdown()
 
 
+def check_pool(workers: int | None, gpus_per_worker: float) -> None:
+    """CnosError for a number of actors under 1 or a negative share of a GPU."""
+    if workers is not None and workers < 1:
+        raise CnosError(f"--workers must be >= 1, got {workers}")
+    if gpus_per_worker < 0:
+        raise CnosError(f"--gpus-per-worker must be >= 0, got {gpus_per_worker}")
+
+
 class SegmenterWorker:
     """One Ray actor: builds its segmenter on its first image (so that a bad bank or weights file comes back as
     that error, not as a dead actor), then segments the images it is given, as jobs made by `make_jobs`, with
@@ -82,10 +90,7 @@ def segment_images_ray(make_segmenter: Callable[[], object], make_jobs: MakeJobs
     """Segment the (scene_id, im_id) images on `workers` Ray actors (default: one per cluster CPU), each holding
     `gpus_per_worker` of a GPU and calling `make_segmenter` once; `on_result` gets each image's result (with
     its overlay if `overlay` is given), in the order they finish."""
-    if workers is not None and workers < 1:
-        raise CnosError(f"--workers must be >= 1, got {workers}")
-    if gpus_per_worker < 0:
-        raise CnosError(f"--gpus-per-worker must be >= 0, got {gpus_per_worker}")
+    check_pool(workers, gpus_per_worker)
     with ray_session(address) as ray, tqdm(total=already_done + len(images), initial=already_done, desc=desc,
                                            unit="image") as bar:
         if not images:
@@ -94,16 +99,24 @@ def segment_images_ray(make_segmenter: Callable[[], object], make_jobs: MakeJobs
         actor_class = ray.remote(SegmenterWorker).options(
             num_cpus=1, num_gpus=gpus_per_worker, max_restarts=ACTOR_RESTARTS, max_task_retries=ACTOR_RESTARTS)
         actors = [actor_class.remote(make_segmenter, make_jobs, pass_image_ids, overlay) for _ in range(count)]
-        pool = ray.util.ActorPool(actors)
+        pool, in_flight = ray.util.ActorPool(actors), []
+
+        def submit(actor, image):
+            in_flight.append(actor.segment.remote(image))
+            return in_flight[-1]
+
         try:
-            for result in pool.map_unordered(lambda actor, image: actor.segment.remote(image), images):
+            for result in pool.map_unordered(submit, images):
                 on_result(result)
                 bar.update(1)
+                _, in_flight[:] = ray.wait(in_flight, num_returns=len(in_flight), timeout=0, fetch_local=False)
         except ray.exceptions.RayTaskError as error:
             raise error.cause from None
         except ray.exceptions.RayActorError as error:
             raise CnosError(f"a Ray worker died {ACTOR_RESTARTS + 1} times; the images done so far are "
                             f"checkpointed, rerun with --resume ({error})") from None
-        finally:
+        finally:  # on a failure or a stop: calls cancelled first are not retried (nor reported) on killed actors
+            for ref in in_flight:
+                ray.cancel(ref)
             for actor in actors:
                 ray.kill(actor)

@@ -70,6 +70,21 @@ def checkpoint_settings(args: argparse.Namespace) -> dict:
             "overlays": None if args.vis is None else dataclasses.asdict(overlay_from_args(args))}
 
 
+def check_ray_arguments(args: argparse.Namespace) -> None:
+    """Before any work: --workers and --gpus-per-worker need --ray, and valid values; with --ray, --device cuda
+    and --gpus-per-worker go together."""
+    from ..distributed import check_pool
+
+    if args.ray is None:
+        if args.workers is not None or args.gpus_per_worker:
+            raise CnosError("--workers and --gpus-per-worker need --ray")
+        return
+    check_pool(args.workers, args.gpus_per_worker)
+    if args.device.startswith("cuda") != (args.gpus_per_worker > 0):
+        raise CnosError("with --ray, --device cuda and --gpus-per-worker F (> 0) go together: Ray gives each "
+                        "actor its share of a GPU")
+
+
 def run(args: argparse.Namespace) -> int:
     from ..batch import segment_images, write_batch_results
     from ..bop_io import DatasetLayout, load_targets
@@ -77,6 +92,7 @@ def run(args: argparse.Namespace) -> int:
     from ..images import check_images
     from ..infer_bop import dataset_jobs, results_path, target_images
 
+    check_ray_arguments(args)
     layout = DatasetLayout(args.dataset, args.split, args.sensor)
     out = results_path(args.out, args.method, layout)
     check_outputs(out, args.vis)
@@ -93,9 +109,6 @@ def run(args: argparse.Namespace) -> int:
     else:
         from ..distributed import segment_images_ray
 
-        if args.device.startswith("cuda") != (args.gpus_per_worker > 0):
-            raise CnosError("with --ray, --device cuda and --gpus-per-worker F (> 0) go together: Ray gives each "
-                            "actor its share of a GPU")
         segment_images_ray(functools.partial(dataset_segmenter, args, layout),
                            functools.partial(segmenter_jobs, layout=layout), todo, checkpoints.save,
                            address=args.ray, workers=args.workers, gpus_per_worker=args.gpus_per_worker,

@@ -5,6 +5,7 @@ run must equal, results and overlay files alike.
 """
 
 import argparse
+import functools
 import json
 import os
 import re
@@ -28,6 +29,7 @@ from cnos_runtime.batch import ImageResult
 from cnos_runtime.checkpoints import Checkpoints
 from cnos_runtime.commands import infer_bop as infer_command
 from cnos_runtime.descriptors import build_descriptor
+from cnos_runtime.distributed import segment_images_ray
 from cnos_runtime.errors import CnosError
 from cnos_runtime.pack import load_pack
 from cnos_runtime.pbr_templates import PbrTemplateConfig, write_pbr_pack
@@ -149,10 +151,21 @@ def test_without_resume_checkpoints_are_discarded_and_other_settings_are_refused
     assert_same_results(load_results(tmp_path), serial)  # the marker is gone: everything recomputed
 
 
-def test_ray_actor_pool_equals_the_serial_run(local_ray, dataset_and_bank, serial, serial_overlays, tmp_path):
+def bar_counts(stderr: str) -> list[int]:
+    """The image counts the progress bar showed, in order; every line of stderr must be that one bar's."""
+    frames = [frame for frame in re.split(r"[\r\n]", stderr) if frame.strip()]
+    assert frames and all(frame.startswith("infer synth/test: ") for frame in frames), frames
+    return [int(re.search(rf"\| (\d+)/{IMAGES} \[", frame).group(1)) for frame in frames]
+
+
+def test_ray_actor_pool_equals_the_serial_run(local_ray, dataset_and_bank, serial, serial_overlays, tmp_path,
+                                              capsys):
     root, bank = dataset_and_bank
+    capsys.readouterr()
     assert infer(root, bank, tmp_path, "--ray", "--workers", "2", "--vis", tmp_path / "vis", "--vis-threshold",
                  "0") == 0
+    counts = bar_counts(capsys.readouterr().err)  # one bar for the whole job, fed by both actors
+    assert counts[0] == 0 and counts[-1] == IMAGES and counts == sorted(counts)
     assert_same_results(load_results(tmp_path), serial)
     assert overlay_files(tmp_path / "vis") == serial_overlays  # the same files, byte for byte
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([RESULTS, Path(RESULTS).stem + ".timings.json",
@@ -162,7 +175,7 @@ def test_ray_actor_pool_equals_the_serial_run(local_ray, dataset_and_bank, seria
 
 @pytest.mark.parametrize("mode", ["serial", "ray"])
 def test_a_failed_run_publishes_no_overlay_and_resume_publishes_the_whole_set(
-        mode, request, dataset_and_bank, serial, serial_overlays, tmp_path):
+        mode, request, dataset_and_bank, serial, serial_overlays, tmp_path, capfd):
     """Image 5's mask is broken: the run fails on it and publishes no overlay, whatever the other images did;
     once it is mended, --resume segments only the images not checkpointed and publishes every overlay once."""
     root, bank = dataset_and_bank
@@ -177,15 +190,56 @@ def test_a_failed_run_publishes_no_overlay_and_resume_publishes_the_whole_set(
     with pytest.raises(CnosError, match=rf"{re.escape(str(mask))}: mask is 4x4 but the image is"):
         infer(data, bank, out, *ray_args, "--vis", vis, "--vis-threshold", "0")
     assert not vis.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+    if ray_args:  # the calls still on the actors are cancelled, not retried (with a notice each) when they go
+        time.sleep(3)
+        assert "retries remaining" not in "".join(capfd.readouterr())
     done = sorted(p.name for p in (out / f".{RESULTS}.parts").glob("0*.json"))
     assert done and "000000_000005.json" not in done  # some images were checkpointed before the failure
     mask.write_bytes(good)
+    capfd.readouterr()
     assert infer(data, bank, out, *ray_args, "--vis", vis, "--vis-threshold", "0", "--resume") == 0
+    counts = bar_counts(capfd.readouterr().err)  # the bar starts at the images resumed
+    assert counts[0] == len(done) and counts[-1] == IMAGES
     timings = json.loads((out / RESULTS).with_suffix(".timings.json").read_text())
     assert [t["image_id"] for t in timings] == list(range(IMAGES))
     assert_same_results(load_results(out), serial)
     assert overlay_files(vis) == serial_overlays
     assert sorted(p.name for p in out.iterdir()) == sorted([RESULTS, Path(RESULTS).stem + ".timings.json"])
+
+
+@pytest.mark.parametrize("flags, message", [
+    (("--workers", "2"), "--workers and --gpus-per-worker need --ray"),
+    (("--gpus-per-worker", "0.5"), "--workers and --gpus-per-worker need --ray"),
+    (("--ray", "--workers", "0"), "--workers must be >= 1, got 0"),
+    (("--ray", "--gpus-per-worker", "-1"), "--gpus-per-worker must be >= 0, got -1.0"),
+    (("--ray", "--device", "cuda"), "with --ray, --device cuda and --gpus-per-worker F (> 0) go together"),
+    (("--ray", "--gpus-per-worker", "0.5"), "with --ray, --device cuda and --gpus-per-worker F (> 0) go together"),
+])
+def test_ray_options_are_refused_before_any_work(dataset_and_bank, serial, tmp_path, flags, message):
+    root, bank = dataset_and_bank
+    checkpoints = stopped_run(root, bank, tmp_path, serial)
+    before = {path: path.read_bytes() for path in checkpoints.folder.iterdir()}
+    with pytest.raises(CnosError, match=re.escape(message)):
+        infer(root, bank, tmp_path, *flags)
+    assert {path: path.read_bytes() for path in checkpoints.folder.iterdir()} == before  # not even discarded
+
+
+def test_each_actor_builds_its_segmenter_once(local_ray, dataset_and_bank, tmp_path):
+    root, bank = dataset_and_bank
+    args, layout, builds = infer_args(root, bank, tmp_path), bop_io.DatasetLayout(root), tmp_path / "builds"
+    images = [(0, im_id) for im_id in range(IMAGES)]
+
+    def make_segmenter():  # runs in the actor: one line per segmenter built (bank, descriptor, proposer)
+        with builds.open("a") as log:
+            log.write(f"{os.getpid()}\n")
+        return infer_command.dataset_segmenter(args, layout)
+
+    results = []
+    segment_images_ray(make_segmenter, functools.partial(infer_command.segmenter_jobs, layout=layout), images,
+                       results.append, workers=2, pass_image_ids=True)
+    assert sorted((result.scene_id, result.image_id) for result in results) == images
+    pids = builds.read_text().split()
+    assert len(pids) == len(set(pids)) == 2  # one build in each of the two actors, for eight images
 
 
 def actor_pids() -> list[int]:
@@ -240,6 +294,23 @@ def test_ray_without_the_extra_is_a_one_line_error(dataset_and_bank, tmp_path):
     assert result.returncode == 1
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert lines == ["cnos infer-bop: error: --ray needs Ray: pip install 'opencnos[distributed]'"]
+
+
+@pytest.mark.slow
+def test_cli_a_failing_image_on_ray_is_one_error_line_and_publishes_nothing(dataset_and_bank, tmp_path):
+    root, bank = dataset_and_bank
+    data = tmp_path / "synth"
+    shutil.copytree(root, data)
+    mask = bop_io.DatasetLayout(data).mask_visib_path(0, 5, 0)
+    write_image(mask, np.zeros((4, 4), np.uint8))
+    command = [sys.executable, "-m", "cnos_runtime.cli", "infer-bop", data, "--bank", bank, "--proposals", "gt",
+               "--method", "cnosgt", "--out", tmp_path / "out", "--vis", tmp_path / "vis", "--ray", "--workers", "2"]
+    result = subprocess.run([str(a) for a in command], cwd=REPO, check=False, capture_output=True, text=True,
+                            timeout=300, env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert result.returncode == 1
+    lines = [line for line in re.split(r"[\r\n]", result.stderr) if line.strip() and not line.startswith("infer ")]
+    assert lines == [f"cnos infer-bop: error: {mask}: mask is 4x4 but the image is 96x72"]  # no Ray retry notices
+    assert not (tmp_path / "vis").exists() and not (tmp_path / "out" / RESULTS).exists()
 
 
 def free_port() -> int:
