@@ -209,6 +209,32 @@ def test_scene_rendered_on_ray_equals_the_serial_render(local_ray, tmp_path):
     assert leftovers(distributed) == []
 
 
+def test_render_scene_ray_without_the_extra_is_a_one_line_error(tmp_path):
+    (tmp_path / "scene.toml").write_text(SCENE_SPEC)
+    code = ("import sys; sys.modules['ray'] = None\n"
+            "from blender_addon.scenes.cli import main\n"
+            f"sys.exit(main([{str(tmp_path / 'scene.toml')!r}, '--out', {str(tmp_path / 'tinyray')!r}, '--ray']))")
+    result = subprocess.run([sys.executable, "-c", code], cwd=REPO, check=False, capture_output=True, text=True,
+                            timeout=300, env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert result.returncode == 2
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert lines == ["cnos-render-scene: error: --ray needs Ray: pip install 'opencnos[distributed]'"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scene.toml"]
+
+
+def test_ray_options_without_ray_are_refused_before_any_work(models, tmp_path, capsys):
+    from blender_addon.cli import main as onboard_main
+    from blender_addon.scenes.cli import main as render_scene_main
+
+    (tmp_path / "scene.toml").write_text(SCENE_SPEC)
+    assert onboard_main([str(models / "box.stl"), "--out", str(tmp_path / "pack"), "--keep-going"]) == 2
+    assert onboard_main([str(models / "box.stl"), "--out", str(tmp_path / "pack"), "--workers", "2"]) == 2
+    assert render_scene_main([str(tmp_path / "scene.toml"), "--out", str(tmp_path / "tinyray"), "--workers", "2"]) == 2
+    assert capsys.readouterr().err.splitlines() == ["cnos-onboard: error: --keep-going and --workers need --ray"] * 2 \
+        + ["cnos-render-scene: error: --workers needs --ray"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scene.toml"]
+
+
 @pytest.mark.slow
 def test_cli_keep_going_prints_the_pack_lists_the_failure_and_exits_1(models, tmp_path):
     result = subprocess.run(
