@@ -214,7 +214,7 @@ def _render_images(spec, tmp: Path, dataset_name: str, start: int, stop: int, qu
             sampler.draw(im_id, built.instances)
         for im_id in range(start, stop):
             writer.add_image(im_id, render_image(built, spec, sampler, im_id))
-            queue.put(f"{spec.name}: image {im_id + 1}/{spec.render.images}")
+            queue.put((im_id, f"{spec.name}: image {im_id + 1}/{spec.render.images}"))
         return writer.records(), bpy.app.version_string
     finally:
         remove_scene(built)
@@ -255,14 +255,14 @@ def _render_scene_ray_locked(spec, out_dir: Path, total: int, address: str,
         queue = ray.util.queue.Queue(actor_options={"num_cpus": 0})
         tmp = swap.start_empty(out_dir)
         refs = [task.remote(spec, tmp, out_dir.name, start, stop, queue) for start, stop in bounds]
-        running, done = list(refs), 0
+        running, rendered = list(refs), set()
         try:
             yield Progress(0, total, f"{spec.name}: {total} images in {chunks} Ray task(s)")
             while running:
                 finished, running = ray.wait(running, num_returns=1, timeout=0.2)
-                for message in queue.get_nowait_batch(queue.qsize()):
-                    done = min(done + 1, total)  # a retried chunk reports its images again
-                    yield Progress(done, total, message)
+                for im_id, message in queue.get_nowait_batch(queue.qsize()):
+                    rendered.add(im_id)  # a retried chunk reports its images again: counted once
+                    yield Progress(len(rendered), total, message)
                 for ref in finished:
                     try:
                         ray.get(ref)

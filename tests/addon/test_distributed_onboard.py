@@ -186,17 +186,24 @@ model = "{ASSETS / 'toy_block.ply'}"
 """
 
 
-def test_scene_rendered_on_ray_equals_the_serial_render(local_ray, tmp_path):
-    from blender_addon.scenes.render import render_scene
+@pytest.fixture(scope="module")
+def scene_spec(tmp_path_factory):
     from blender_addon.scenes.spec import load_scene_spec
 
-    (tmp_path / "scene.toml").write_text(SCENE_SPEC)
-    spec = load_scene_spec(tmp_path / "scene.toml")
-    serial = render_scene(spec, tmp_path / "serial" / "tinyray")  # same folder name: scene_gt_coco names it
-    # 5 images in chunks 0-1, 2-3, 4 (placement redrawn every 2 images: chunks start mid-stream of every draw)
-    seen = []
-    distributed = run_steps(render_scene_steps_ray(spec, tmp_path / "ray" / "tinyray", workers=3), seen.append)
-    assert seen[-1].done == seen[-1].total == 5
+    path = tmp_path_factory.mktemp("spec") / "scene.toml"
+    path.write_text(SCENE_SPEC)
+    return load_scene_spec(path)
+
+
+@pytest.fixture(scope="module")
+def serial_scene(scene_spec, tmp_path_factory):
+    from blender_addon.scenes.render import render_scene
+
+    return render_scene(scene_spec, tmp_path_factory.mktemp("serial") / "tinyray")  # scene_gt_coco names it
+
+
+def assert_same_dataset(distributed: Path, serial: Path) -> None:
+    """Every file of the serial render, byte for byte but RGB (within the denoiser's tolerance)."""
     serial_files, ray_files = files(serial), files(distributed)
     assert sorted(ray_files) == sorted(serial_files) and len(serial_files) > 30
     for name, path in serial_files.items():
@@ -207,6 +214,34 @@ def test_scene_rendered_on_ray_equals_the_serial_render(local_ray, tmp_path):
         else:  # depth, masks, models, scene_camera / scene_gt / scene_gt_info / scene_gt_coco, targets, render_info
             assert ray_files[name].read_bytes() == path.read_bytes(), name
     assert leftovers(distributed) == []
+
+
+def test_scene_rendered_on_ray_equals_the_serial_render(local_ray, scene_spec, serial_scene, tmp_path):
+    # 5 images in chunks 0-1, 2-3, 4 (placement redrawn every 2 images: chunks start mid-stream of every draw)
+    seen = []
+    distributed = run_steps(render_scene_steps_ray(scene_spec, tmp_path / "tinyray", workers=3), seen.append)
+    assert seen[-1].done == seen[-1].total == 5
+    assert_same_dataset(distributed, serial_scene)
+
+
+@pytest.mark.slow
+def test_killed_scene_workers_are_retried_and_the_dataset_still_equals_the_serial_render(
+        local_ray, scene_spec, serial_scene, tmp_path):
+    killed, seen = [], []
+
+    def kill_the_workers(step):  # both chunks, once an image is on disk: the one that reported renders it again
+        seen.append(step)
+        if step.done >= 1 and not killed:
+            pids = task_pids("_render_images")
+            for pid in pids:
+                os.kill(pid, signal.SIGKILL)
+            killed.append((step.done, len(pids)))
+
+    distributed = run_steps(render_scene_steps_ray(scene_spec, tmp_path / "tinyray", workers=2), kill_the_workers)
+    assert killed and killed[0][0] < 5 and killed[0][1] >= 1, "no worker was killed mid-run"
+    counts = [step.done for step in seen]
+    assert counts == sorted(counts) and counts.count(5) == 1  # each image counted once, retried or not
+    assert_same_dataset(distributed, serial_scene)
 
 
 def test_render_scene_ray_without_the_extra_is_a_one_line_error(tmp_path):
