@@ -65,6 +65,19 @@ def check_pool(workers: int | None, gpus_per_worker: float) -> None:
         raise CnosError(f"--gpus-per-worker must be >= 0, got {gpus_per_worker}")
 
 
+def pool_size(resources: dict, workers: int | None, gpus_per_worker: float) -> int:
+    """How many actors the pool starts: `workers`, by default as many as the cluster's `resources` hold (each
+    holds 1 CPU and `gpus_per_worker` GPU). More is refused: an actor that cannot be placed would hold its
+    images forever."""
+    cpus, gpus = resources.get("CPU", 0), resources.get("GPU", 0)
+    room = int(cpus) if not gpus_per_worker else min(int(cpus), int(gpus / gpus_per_worker + 1e-9))
+    if room < 1 or (workers or 0) > room:
+        asked = f"--workers {workers}: " if workers else ""
+        raise CnosError(f"{asked}the Ray cluster has room for {room} actor(s) ({cpus:g} CPUs, {gpus:g} GPUs; "
+                        f"each actor holds 1 CPU and {gpus_per_worker:g} GPU)")
+    return workers or room
+
+
 class SegmenterWorker:
     """One Ray actor: builds its segmenter on its first image (so that a bad bank or weights file comes back as
     that error, not as a dead actor), then segments the images it is given, as jobs made by `make_jobs`, with
@@ -95,7 +108,7 @@ def segment_images_ray(make_segmenter: Callable[[], object], make_jobs: MakeJobs
                                            unit="image") as bar:
         if not images:
             return
-        count = min(workers or max(1, int(ray.cluster_resources().get("CPU", 1))), len(images))
+        count = min(pool_size(ray.cluster_resources(), workers, gpus_per_worker), len(images))
         actor_class = ray.remote(SegmenterWorker).options(
             num_cpus=1, num_gpus=gpus_per_worker, max_restarts=ACTOR_RESTARTS, max_task_retries=ACTOR_RESTARTS)
         actors = [actor_class.remote(make_segmenter, make_jobs, pass_image_ids, overlay) for _ in range(count)]

@@ -224,6 +224,28 @@ def test_ray_options_are_refused_before_any_work(dataset_and_bank, serial, tmp_p
     assert {path: path.read_bytes() for path in checkpoints.folder.iterdir()} == before  # not even discarded
 
 
+@pytest.mark.parametrize("flags, message", [
+    (("--workers", "3"), "--workers 3: the Ray cluster has room for 2 actor(s) (2 CPUs, 0 GPUs; each actor holds "
+                         "1 CPU and 0 GPU)"),
+    (("--device", "cuda", "--gpus-per-worker", "0.5"), "the Ray cluster has room for 0 actor(s) (2 CPUs, 0 GPUs; "
+                                                       "each actor holds 1 CPU and 0.5 GPU)"),
+])
+def test_more_actors_than_the_cluster_holds_are_refused(local_ray, dataset_and_bank, tmp_path, flags, message):
+    root, bank = dataset_and_bank
+    outcome = {}
+
+    def run():
+        try:
+            infer(root, bank, tmp_path, "--ray", *flags)
+        except CnosError as error:
+            outcome["error"] = str(error)
+
+    thread = threading.Thread(target=run, daemon=True)  # an actor that is never placed would wait forever
+    thread.start()
+    thread.join(timeout=120)
+    assert not thread.is_alive() and outcome == {"error": message}
+
+
 def test_each_actor_builds_its_segmenter_once(local_ray, dataset_and_bank, tmp_path):
     root, bank = dataset_and_bank
     args, layout, builds = infer_args(root, bank, tmp_path), bop_io.DatasetLayout(root), tmp_path / "builds"
