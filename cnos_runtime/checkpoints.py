@@ -31,8 +31,8 @@ class Checkpoints:
         settings_path = self.folder / SETTINGS_FILE
         if resume and settings_path.is_file():
             previous = load_json(settings_path)
-            if previous != settings:
-                changed = sorted(key for key in set(previous) | set(settings) if previous.get(key) != settings.get(key))
+            changed = sorted(key for key in set(previous) | set(settings) if previous.get(key) != settings.get(key))
+            if changed:  # a setting absent from older checkpoints counts as None (off)
                 raise CnosError(f"{self.folder}: checkpoints were made with other settings ({', '.join(changed)}); "
                                 f"run without --resume to start again")
         else:

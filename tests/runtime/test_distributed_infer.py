@@ -158,6 +158,13 @@ def bar_counts(stderr: str) -> list[int]:
     return [int(re.search(rf"\| (\d+)/{IMAGES} \[", frame).group(1)) for frame in frames]
 
 
+def test_a_setting_missing_from_older_checkpoints_counts_as_off(tmp_path):
+    Checkpoints(tmp_path / RESULTS, {"threshold": 0.5}).save(ImageResult(0, 0, [], {}))
+    assert Checkpoints(tmp_path / RESULTS, {"threshold": 0.5, "overlays": None}, resume=True).is_done(0, 0)
+    with pytest.raises(CnosError, match=r"other settings \(overlays\)"):
+        Checkpoints(tmp_path / RESULTS, {"threshold": 0.5, "overlays": {"top_per_object": 1}}, resume=True)
+
+
 def test_ray_actor_pool_equals_the_serial_run(local_ray, dataset_and_bank, serial, serial_overlays, tmp_path,
                                               capsys):
     root, bank = dataset_and_bank
