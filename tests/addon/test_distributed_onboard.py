@@ -129,6 +129,13 @@ def test_a_failing_model_fails_the_run_and_commits_nothing(local_ray, models, se
     assert not out.exists() and leftovers(out) == []
 
 
+def test_gpu_onboarding_on_a_cluster_without_gpus_is_refused(local_ray, models, tmp_path):
+    out = tmp_path / "pack"
+    with pytest.raises(InputError, match=r"^--device GPU: the Ray cluster has no GPU; use --device CPU$"):
+        run_steps(onboard_steps_ray([models / "box.stl"], out, OnboardConfig(views=12, device="GPU")))
+    assert not out.exists() and leftovers(out) == []
+
+
 def test_keep_going_commits_the_good_models_and_lists_the_failures(local_ray, models, serial_pack, tmp_path):
     out = tmp_path / "pack"
     shutil.copytree(serial_pack, out)
