@@ -114,25 +114,31 @@ def staged_overlays(vis_dir: Path) -> Iterator[OverlayStage]:
         shutil.rmtree(stage.folder, ignore_errors=True)
 
 
-def segment_job(segmenter, job: ImageJob, pass_image_ids: bool = False, overlay: OverlayConfig | None = None,
-                verbose: bool = False) -> ImageResult:
-    """Segment one job's image; `pass_image_ids` gives the proposer the ids (the `gt` proposer needs them),
-    `verbose` prints the image's stage timings; with `overlay`, the result carries the overlay drawing what it
-    selects with the bank's object names."""
+def segment_job(segmenter, job: ImageJob, pass_image_ids: bool = False,
+                overlay: OverlayConfig | None = None) -> ImageResult:
+    """Segment one job's image; `pass_image_ids` gives the proposer the ids (the `gt` proposer needs them);
+    with `overlay`, the result carries the overlay drawing what it selects with the bank's object names."""
     image = load_rgb(job.path)
     context = {"scene_id": job.scene_id, "image_id": job.image_id} if pass_image_ids else {}
     if job.depth_path is not None:
         context.update(depth=read_depth(job.depth_path, job.depth_scale), K=job.K)
     with naming(job.depth_path):
         detections = segment_or_name_the_image(segmenter, image, job.path, context)
-    if verbose:
-        stages = ", ".join(f"{stage} {seconds:.3f} s" for stage, seconds in detections.timings.items())
-        tqdm.write(f"{job.path}: {len(detections)} detections; {stages}")
     png = None if overlay is None else encode_overlay(image, detections, segmenter.bank.obj_names, overlay, job.path)
     timing = {"image": str(job.path), "scene_id": job.scene_id, "image_id": job.image_id,
               "detections": len(detections), **detections.timings, "time": detections.seconds}
     return ImageResult(job.scene_id, job.image_id, detection_entries(detections, job.scene_id, job.image_id), timing,
                        job.overlay_name, png)
+
+
+def timing_line(timing: dict) -> str:
+    """An image's timing record as `--verbose` prints it: its path, detections and stage timings."""
+    stages = ", ".join(f"{stage} {seconds:.3f} s" for stage, seconds in timing.items() if stage not in TIMING_FIELDS)
+    return f"{timing['image']}: {timing['detections']} detections; {stages}"
+
+
+TIMING_FIELDS = ("image", "scene_id", "image_id", "detections", "time")
+"""The fields of a timing record that are not stages."""
 
 
 def segment_images(segmenter, jobs: list[ImageJob], pass_image_ids: bool = False,
@@ -141,12 +147,15 @@ def segment_images(segmenter, jobs: list[ImageJob], pass_image_ids: bool = False
                    already_done: int = 0) -> BatchRun:
     """Segment each job's image in this process (see segment_job); `on_result` is called with each image's
     result as it finishes (infer-bop checkpoints it, with its overlay; an OverlayStage stages the overlay),
-    the bar starts at `already_done` (images resumed). Check the images first (`check_images`)."""
+    `verbose` prints each image's stage timings, the bar starts at `already_done` (images resumed). Check the
+    images first (`check_images`)."""
     run = BatchRun()
     with tqdm(total=already_done + len(jobs), initial=already_done, desc=desc, unit="image",
               disable=not progress) as bar:
         for job in jobs:
-            result = segment_job(segmenter, job, pass_image_ids, overlay, verbose)
+            result = segment_job(segmenter, job, pass_image_ids, overlay)
+            if verbose:
+                tqdm.write(timing_line(result.timing))
             if on_result is not None:
                 on_result(result)
             run.add(result)

@@ -15,7 +15,7 @@ from contextlib import contextmanager
 
 from tqdm import tqdm
 
-from .batch import ImageJob, ImageResult, segment_job
+from .batch import ImageJob, ImageResult, segment_job, timing_line
 from .config import OverlayConfig
 from .errors import CnosError
 from .memory import fix_mmap_threshold
@@ -99,10 +99,12 @@ class SegmenterWorker:
 def segment_images_ray(make_segmenter: Callable[[], object], make_jobs: MakeJobs, images: list[tuple[int, int]],
                        on_result: Callable[[ImageResult], None], address: str = LOCAL, workers: int | None = None,
                        gpus_per_worker: float = 0.0, pass_image_ids: bool = False,
-                       overlay: OverlayConfig | None = None, desc: str = "segment", already_done: int = 0) -> None:
-    """Segment the (scene_id, im_id) images on `workers` Ray actors (default: one per cluster CPU), each holding
-    `gpus_per_worker` of a GPU and calling `make_segmenter` once; `on_result` gets each image's result (with
-    its overlay if `overlay` is given), in the order they finish."""
+                       overlay: OverlayConfig | None = None, desc: str = "segment", verbose: bool = False,
+                       already_done: int = 0) -> None:
+    """Segment the (scene_id, im_id) images on `workers` Ray actors (default: as many as the cluster holds),
+    each holding `gpus_per_worker` of a GPU and calling `make_segmenter` once; `on_result` gets each image's
+    result (with its overlay if `overlay` is given), in the order they finish; `verbose` prints its stage
+    timings, as segment_images does."""
     check_pool(workers, gpus_per_worker)
     with ray_session(address) as ray, tqdm(total=already_done + len(images), initial=already_done, desc=desc,
                                            unit="image") as bar:
@@ -120,6 +122,8 @@ def segment_images_ray(make_segmenter: Callable[[], object], make_jobs: MakeJobs
 
         try:
             for result in pool.map_unordered(submit, images):
+                if verbose:
+                    tqdm.write(timing_line(result.timing))
                 on_result(result)
                 bar.update(1)
                 _, in_flight[:] = ray.wait(in_flight, num_returns=len(in_flight), timeout=0, fetch_local=False)

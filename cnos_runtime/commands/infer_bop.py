@@ -112,7 +112,8 @@ def run(args: argparse.Namespace) -> int:
         segment_images_ray(functools.partial(dataset_segmenter, args, layout),
                            functools.partial(segmenter_jobs, layout=layout), todo, checkpoints.save,
                            address=args.ray, workers=args.workers, gpus_per_worker=args.gpus_per_worker,
-                           pass_image_ids=gt, overlay=overlay, desc=desc, already_done=resumed)
+                           pass_image_ids=gt, overlay=overlay, desc=desc, verbose=args.verbose,
+                           already_done=resumed)
     result = checkpoints.collect(images)
     if args.vis is not None:
         checkpoints.overlays.publish(args.vis)

@@ -170,9 +170,12 @@ def test_ray_actor_pool_equals_the_serial_run(local_ray, dataset_and_bank, seria
     root, bank = dataset_and_bank
     capsys.readouterr()
     assert infer(root, bank, tmp_path, "--ray", "--workers", "2", "--vis", tmp_path / "vis", "--vis-threshold",
-                 "0") == 0
-    counts = bar_counts(capsys.readouterr().err)  # one bar for the whole job, fed by both actors
+                 "0", "--verbose") == 0
+    captured = capsys.readouterr()
+    counts = bar_counts(captured.err)  # one bar for the whole job, fed by both actors
     assert counts[0] == 0 and counts[-1] == IMAGES and counts == sorted(counts)
+    timed = sorted(line.split(":")[0] for line in captured.out.splitlines() if " detections; proposals " in line)
+    assert timed == sorted(str(bop_io.DatasetLayout(root).image_path(0, im_id)) for im_id in range(IMAGES))
     assert_same_results(load_results(tmp_path), serial)
     assert overlay_files(tmp_path / "vis") == serial_overlays  # the same files, byte for byte
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([RESULTS, Path(RESULTS).stem + ".timings.json",
