@@ -205,6 +205,8 @@ def test_a_failed_run_publishes_no_overlay_and_resume_publishes_the_whole_set(
         assert "retries remaining" not in "".join(capfd.readouterr())
     done = sorted(p.name for p in (out / f".{RESULTS}.parts").glob("0*.json"))
     assert done and "000000_000005.json" not in done  # some images were checkpointed before the failure
+    staged = sorted(p.stem for p in (out / f".{RESULTS}.parts" / "overlays").iterdir())
+    assert staged == [Path(name).stem for name in done]  # each with its overlay, staged, not published
     mask.write_bytes(good)
     capfd.readouterr()
     assert infer(data, bank, out, *ray_args, "--vis", vis, "--vis-threshold", "0", "--resume") == 0
