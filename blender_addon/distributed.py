@@ -14,6 +14,7 @@ Ray is imported lazily.
 from __future__ import annotations
 
 import shutil
+import socket
 from collections.abc import Generator, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
@@ -25,6 +26,8 @@ from .core.steps import Progress, run_steps
 
 LOCAL = "local"
 """`--ray` without an address: start a Ray runtime on this machine for the run."""
+ADDRESS_TIMEOUT = 5.0
+"""Seconds a HOST:PORT address has to accept a connection."""
 TASK_RETRIES = 2
 """How often a task whose worker process died is run again before the run fails."""
 
@@ -39,11 +42,25 @@ def import_ray():
     return ray
 
 
+def check_address(address: str) -> None:
+    """InputError unless a HOST:PORT address answers (ray.init would wait minutes for it, printing warnings)."""
+    if address in (LOCAL, "auto"):
+        return
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise InputError(f"--ray {address}: not auto or HOST:PORT")
+    try:
+        socket.create_connection((host, int(port)), timeout=ADDRESS_TIMEOUT).close()
+    except OSError as error:
+        raise InputError(f"--ray {address}: no Ray head node answers there ({error.strerror or error})") from None
+
+
 @contextmanager
 def ray_session(address: str) -> Iterator[object]:
     """Connect to Ray (`local` starts one here, `auto` or HOST:PORT joins a cluster) and disconnect afterwards;
     a Ray session already open in this process is used as it is and left open."""
     ray = import_ray()
+    check_address(address)
     if ray.is_initialized():
         yield ray
         return

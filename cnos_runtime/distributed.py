@@ -10,6 +10,7 @@ fails, with a one-line error.
 
 from __future__ import annotations
 
+import socket
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
@@ -22,6 +23,8 @@ from .memory import fix_mmap_threshold
 
 LOCAL = "local"
 """`--ray` without an address: start a Ray runtime on this machine for the run."""
+ADDRESS_TIMEOUT = 5.0
+"""Seconds a HOST:PORT address has to accept a connection."""
 ACTOR_RESTARTS = 3
 """How often a dead actor is restarted (and its images retried) before the run fails."""
 MakeJobs = Callable[..., list[ImageJob]]
@@ -38,11 +41,25 @@ def import_ray():
     return ray
 
 
+def check_address(address: str) -> None:
+    """CnosError unless a HOST:PORT address answers (ray.init would wait minutes for it, printing warnings)."""
+    if address in (LOCAL, "auto"):
+        return
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise CnosError(f"--ray {address}: not auto or HOST:PORT")
+    try:
+        socket.create_connection((host, int(port)), timeout=ADDRESS_TIMEOUT).close()
+    except OSError as error:
+        raise CnosError(f"--ray {address}: no Ray head node answers there ({error.strerror or error})") from None
+
+
 @contextmanager
 def ray_session(address: str) -> Iterator[object]:
     """Connect to Ray (`local` starts one here, `auto` or HOST:PORT joins a cluster) and disconnect afterwards;
     a Ray session already open in this process (a test's, a notebook's) is used as it is and left open."""
     ray = import_ray()
+    check_address(address)
     if ray.is_initialized():
         yield ray
         return

@@ -71,14 +71,15 @@ def checkpoint_settings(args: argparse.Namespace) -> dict:
 
 
 def check_ray_arguments(args: argparse.Namespace) -> None:
-    """Before any work: --workers and --gpus-per-worker need --ray, and valid values; with --ray, --device cuda
-    and --gpus-per-worker go together."""
-    from ..distributed import check_pool
+    """Before any work: --workers and --gpus-per-worker need --ray, and valid values; a --ray address must
+    answer; with --ray, --device cuda and --gpus-per-worker go together."""
+    from ..distributed import check_address, check_pool
 
     if args.ray is None:
         if args.workers is not None or args.gpus_per_worker:
             raise CnosError("--workers and --gpus-per-worker need --ray")
         return
+    check_address(args.ray)
     check_pool(args.workers, args.gpus_per_worker)
     if args.device.startswith("cuda") != (args.gpus_per_worker > 0):
         raise CnosError("with --ray, --device cuda and --gpus-per-worker F (> 0) go together: Ray gives each "

@@ -8,6 +8,7 @@ import json
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -126,6 +127,16 @@ def test_a_failing_model_fails_the_run_and_commits_nothing(local_ray, models, se
         run_steps(onboard_steps_ray([models / "box.stl", models / "flat.ply"], out, TINY, workers=2))
     assert "flat.ply" in str(error.value) and "zero-size mesh" in str(error.value)
     assert "\n" not in str(error.value)
+    assert not out.exists() and leftovers(out) == []
+
+
+def test_an_address_where_no_ray_answers_is_a_one_line_error(local_ray, models, tmp_path):
+    with socket.socket() as sock:  # a port nothing listens on
+        sock.bind(("127.0.0.1", 0))
+        address = f"127.0.0.1:{sock.getsockname()[1]}"
+    out = tmp_path / "pack"
+    with pytest.raises(InputError, match=rf"^--ray {address}: no Ray head node answers there \(Connection refused\)$"):
+        run_steps(onboard_steps_ray([models / "box.stl"], out, TINY, address=address))
     assert not out.exists() and leftovers(out) == []
 
 

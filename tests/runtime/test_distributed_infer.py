@@ -113,6 +113,12 @@ def test_serial_run_covers_every_target_image(serial):
     assert sorted({r["image_id"] for r in serial}) == list(range(IMAGES))
 
 
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
 def stopped_run(root, bank, out, serial) -> Checkpoints:
     """The checkpoints a run stopped after images 0-2 leaves; image 1's score is a marker that --resume keeps."""
     checkpoints = Checkpoints(out / RESULTS, infer_command.checkpoint_settings(infer_args(root, bank, out)))
@@ -223,6 +229,8 @@ def test_a_failed_run_publishes_no_overlay_and_resume_publishes_the_whole_set(
     (("--workers", "2"), "--workers and --gpus-per-worker need --ray"),
     (("--gpus-per-worker", "0.5"), "--workers and --gpus-per-worker need --ray"),
     (("--ray", "--workers", "0"), "--workers must be >= 1, got 0"),
+    (("--ray", "nowhere"), "--ray nowhere: not auto or HOST:PORT"),
+    (("--ray", f"127.0.0.1:{free_port()}"), ": no Ray head node answers there (Connection refused)"),
     (("--ray", "--gpus-per-worker", "-1"), "--gpus-per-worker must be >= 0, got -1.0"),
     (("--ray", "--device", "cuda"), "with --ray, --device cuda and --gpus-per-worker F (> 0) go together"),
     (("--ray", "--gpus-per-worker", "0.5"), "with --ray, --device cuda and --gpus-per-worker F (> 0) go together"),
@@ -345,12 +353,6 @@ def test_cli_a_failing_image_on_ray_is_one_error_line_and_publishes_nothing(data
     lines = [line for line in re.split(r"[\r\n]", result.stderr) if line.strip() and not line.startswith("infer ")]
     assert lines == [f"cnos infer-bop: error: {mask}: mask is 4x4 but the image is 96x72"]  # no Ray retry notices
     assert not (tmp_path / "vis").exists() and not (tmp_path / "out" / RESULTS).exists()
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 LOOPBACK_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
