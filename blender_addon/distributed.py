@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import socket
 import sys
 from collections.abc import Generator, Iterator
 from contextlib import contextmanager
@@ -27,6 +28,8 @@ from .core.steps import Progress, run_steps
 
 LOCAL = "local"
 """`--ray` without an address: start a Ray runtime on this machine for the run."""
+ADDRESS_TIMEOUT = 5.0
+"""Seconds a HOST:PORT address has to accept a connection."""
 TASK_RETRIES = 2
 """How often a task whose worker process died is run again before the run fails."""
 
@@ -41,11 +44,25 @@ def import_ray():
     return ray
 
 
+def check_address(address: str) -> None:
+    """InputError unless a HOST:PORT address answers (ray.init would wait minutes for it, printing warnings)."""
+    if address in (LOCAL, "auto"):
+        return
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise InputError(f"--ray {address}: not auto or HOST:PORT")
+    try:
+        socket.create_connection((host, int(port)), timeout=ADDRESS_TIMEOUT).close()
+    except OSError as error:
+        raise InputError(f"--ray {address}: no Ray head node answers there ({error.strerror or error})") from None
+
+
 @contextmanager
 def ray_session(address: str) -> Iterator[object]:
     """Connect to Ray (`local` starts one here, `auto` or HOST:PORT joins a cluster) and disconnect afterwards;
     a Ray session already open in this process is used as it is and left open."""
     ray = import_ray()
+    check_address(address)
     if ray.is_initialized():
         yield ray
         return
@@ -237,7 +254,7 @@ def _render_images(spec, tmp: Path, dataset_name: str, start: int, stop: int, qu
             sampler.draw(im_id, built.instances)
         for im_id in range(start, stop):
             writer.add_image(im_id, render_image(built, spec, sampler, im_id))
-            queue.put(f"{spec.name}: image {im_id + 1}/{spec.render.images}")
+            queue.put((im_id, f"{spec.name}: image {im_id + 1}/{spec.render.images}"))
         return writer.records(), bpy.app.version_string
     finally:
         remove_scene(built)
@@ -278,14 +295,14 @@ def _render_scene_ray_locked(spec, out_dir: Path, total: int, address: str,
         queue = ray.util.queue.Queue(actor_options={"num_cpus": 0})
         tmp = swap.start_empty(out_dir)
         refs = [task.remote(spec, tmp, out_dir.name, start, stop, queue) for start, stop in bounds]
-        running, done = list(refs), 0
+        running, rendered = list(refs), set()
         try:
             yield Progress(0, total, f"{spec.name}: {total} images in {chunks} Ray task(s)")
             while running:
                 finished, running = ray.wait(running, num_returns=1, timeout=0.2)
-                for message in queue.get_nowait_batch(queue.qsize()):
-                    done = min(done + 1, total)  # a retried chunk reports its images again
-                    yield Progress(done, total, message)
+                for im_id, message in queue.get_nowait_batch(queue.qsize()):
+                    rendered.add(im_id)  # a retried chunk reports its images again: counted once
+                    yield Progress(len(rendered), total, message)
                 for ref in finished:
                     try:
                         ray.get(ref)

@@ -3,13 +3,16 @@
 Only the images named in the targets file are processed, with a progress bar; `--proposals gt` uses the
 dataset's visible masks as proposals, to measure the matching stage alone. When the scoring (`--scoring sam6d`)
 or the proposer uses depth, each image's depth PNG and scene_camera.json entry are read from the dataset.
-Each image's results are checkpointed as it finishes (`--resume` skips those) and merged into the results file
-at the end. `--ray` spreads the images over a pool of Ray actors, on this machine or on a cluster.
+Each image's results (and overlay, with --vis) are checkpointed as it finishes (`--resume` skips those); at the
+end the overlays are published into --vis together and the results merged into the results file. `--ray`
+spreads the images over a pool of Ray actors, on this machine or on a cluster; they send the results and
+overlays back to this process, which checkpoints and publishes them as a serial run does.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 from pathlib import Path
 
@@ -63,7 +66,24 @@ def checkpoint_settings(args: argparse.Namespace) -> dict:
             "proposals": args.proposals, "sam_model": args.sam_model, "proposer_weights": args.proposer_weights,
             "descriptor": args.descriptor, "descriptor_weights": args.descriptor_weights,
             "threshold": args.threshold, "max_dets": args.max_dets, "aggregation": args.aggregation,
-            "scoring": args.scoring, "sensor": args.sensor}
+            "scoring": args.scoring, "sensor": args.sensor,
+            "overlays": None if args.vis is None else dataclasses.asdict(overlay_from_args(args))}
+
+
+def check_ray_arguments(args: argparse.Namespace) -> None:
+    """Before any work: --workers and --gpus-per-worker need --ray, and valid values; a --ray address must
+    answer; with --ray, --device cuda and --gpus-per-worker go together."""
+    from ..distributed import check_address, check_pool
+
+    if args.ray is None:
+        if args.workers is not None or args.gpus_per_worker:
+            raise CnosError("--workers and --gpus-per-worker need --ray")
+        return
+    check_address(args.ray)
+    check_pool(args.workers, args.gpus_per_worker)
+    if args.device.startswith("cuda") != (args.gpus_per_worker > 0):
+        raise CnosError("with --ray, --device cuda and --gpus-per-worker F (> 0) go together: Ray gives each "
+                        "actor its share of a GPU")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -73,6 +93,7 @@ def run(args: argparse.Namespace) -> int:
     from ..images import check_images
     from ..infer_bop import dataset_jobs, results_path, target_images
 
+    check_ray_arguments(args)
     layout = DatasetLayout(args.dataset, args.split, args.sensor)
     out = results_path(args.out, args.method, layout)
     check_outputs(out, args.vis)
@@ -81,23 +102,22 @@ def run(args: argparse.Namespace) -> int:
     checkpoints = Checkpoints(out, checkpoint_settings(args), resume=args.resume)
     todo = [(scene_id, im_id) for scene_id, im_id in images if not checkpoints.is_done(scene_id, im_id)]
     gt, desc, resumed = args.proposals == "gt", f"infer {layout.name}/{layout.split}", len(images) - len(todo)
+    overlay = None if args.vis is None else overlay_from_args(args)
     if args.ray is None:
         segmenter = dataset_segmenter(args, layout)
-        segment_images(segmenter, segmenter_jobs(segmenter, layout, todo), pass_image_ids=gt, vis_dir=args.vis,
-                       desc=desc, verbose=args.verbose, on_result=checkpoints.save, already_done=resumed,
-                       overlay=overlay_from_args(args))
+        segment_images(segmenter, segmenter_jobs(segmenter, layout, todo), pass_image_ids=gt, overlay=overlay,
+                       desc=desc, verbose=args.verbose, on_result=checkpoints.save, already_done=resumed)
     else:
         from ..distributed import segment_images_ray
 
-        if args.device.startswith("cuda") != (args.gpus_per_worker > 0):
-            raise CnosError("with --ray, --device cuda and --gpus-per-worker F (> 0) go together: Ray gives each "
-                            "actor its share of a GPU")
         segment_images_ray(functools.partial(dataset_segmenter, args, layout),
                            functools.partial(segmenter_jobs, layout=layout), todo, checkpoints.save,
                            address=args.ray, workers=args.workers, gpus_per_worker=args.gpus_per_worker,
-                           pass_image_ids=gt, vis_dir=args.vis, desc=desc, already_done=resumed,
-                           overlay=overlay_from_args(args))
+                           pass_image_ids=gt, overlay=overlay, desc=desc, verbose=args.verbose,
+                           already_done=resumed)
     result = checkpoints.collect(images)
+    if args.vis is not None:
+        checkpoints.overlays.publish(args.vis)
     write_batch_results(result, out)
     checkpoints.remove()
     print(f"{out}: {len(result.entries)} detections in {len(images)} target images")

@@ -8,6 +8,7 @@ import json
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -129,6 +130,23 @@ def test_a_failing_model_fails_the_run_and_commits_nothing(local_ray, models, se
     assert not out.exists() and leftovers(out) == []
 
 
+def test_an_address_where_no_ray_answers_is_a_one_line_error(local_ray, models, tmp_path):
+    with socket.socket() as sock:  # a port nothing listens on
+        sock.bind(("127.0.0.1", 0))
+        address = f"127.0.0.1:{sock.getsockname()[1]}"
+    out = tmp_path / "pack"
+    with pytest.raises(InputError, match=rf"^--ray {address}: no Ray head node answers there \(Connection refused\)$"):
+        run_steps(onboard_steps_ray([models / "box.stl"], out, TINY, address=address))
+    assert not out.exists() and leftovers(out) == []
+
+
+def test_gpu_onboarding_on_a_cluster_without_gpus_is_refused(local_ray, models, tmp_path):
+    out = tmp_path / "pack"
+    with pytest.raises(InputError, match=r"^--device GPU: the Ray cluster has no GPU; use --device CPU$"):
+        run_steps(onboard_steps_ray([models / "box.stl"], out, OnboardConfig(views=12, device="GPU")))
+    assert not out.exists() and leftovers(out) == []
+
+
 def test_keep_going_commits_the_good_models_and_lists_the_failures(local_ray, models, serial_pack, tmp_path):
     out = tmp_path / "pack"
     shutil.copytree(serial_pack, out)
@@ -186,17 +204,24 @@ model = "{ASSETS / 'toy_block.ply'}"
 """
 
 
-def test_scene_rendered_on_ray_equals_the_serial_render(local_ray, tmp_path):
-    from blender_addon.scenes.render import render_scene
+@pytest.fixture(scope="module")
+def scene_spec(tmp_path_factory):
     from blender_addon.scenes.spec import load_scene_spec
 
-    (tmp_path / "scene.toml").write_text(SCENE_SPEC)
-    spec = load_scene_spec(tmp_path / "scene.toml")
-    serial = render_scene(spec, tmp_path / "serial" / "tinyray")  # same folder name: scene_gt_coco names it
-    # 5 images in chunks 0-1, 2-3, 4 (placement redrawn every 2 images: chunks start mid-stream of every draw)
-    seen = []
-    distributed = run_steps(render_scene_steps_ray(spec, tmp_path / "ray" / "tinyray", workers=3), seen.append)
-    assert seen[-1].done == seen[-1].total == 5
+    path = tmp_path_factory.mktemp("spec") / "scene.toml"
+    path.write_text(SCENE_SPEC)
+    return load_scene_spec(path)
+
+
+@pytest.fixture(scope="module")
+def serial_scene(scene_spec, tmp_path_factory):
+    from blender_addon.scenes.render import render_scene
+
+    return render_scene(scene_spec, tmp_path_factory.mktemp("serial") / "tinyray")  # scene_gt_coco names it
+
+
+def assert_same_dataset(distributed: Path, serial: Path) -> None:
+    """Every file of the serial render, byte for byte but RGB (within the denoiser's tolerance)."""
     serial_files, ray_files = files(serial), files(distributed)
     assert sorted(ray_files) == sorted(serial_files) and len(serial_files) > 30
     for name, path in serial_files.items():
@@ -207,6 +232,60 @@ def test_scene_rendered_on_ray_equals_the_serial_render(local_ray, tmp_path):
         else:  # depth, masks, models, scene_camera / scene_gt / scene_gt_info / scene_gt_coco, targets, render_info
             assert ray_files[name].read_bytes() == path.read_bytes(), name
     assert leftovers(distributed) == []
+
+
+def test_scene_rendered_on_ray_equals_the_serial_render(local_ray, scene_spec, serial_scene, tmp_path):
+    # 5 images in chunks 0-1, 2-3, 4 (placement redrawn every 2 images: chunks start mid-stream of every draw)
+    seen = []
+    distributed = run_steps(render_scene_steps_ray(scene_spec, tmp_path / "tinyray", workers=3), seen.append)
+    assert seen[-1].done == seen[-1].total == 5
+    assert_same_dataset(distributed, serial_scene)
+
+
+@pytest.mark.slow
+def test_killed_scene_workers_are_retried_and_the_dataset_still_equals_the_serial_render(
+        local_ray, scene_spec, serial_scene, tmp_path):
+    killed, seen = [], []
+
+    def kill_the_workers(step):  # both chunks, once an image is on disk: the one that reported renders it again
+        seen.append(step)
+        if step.done >= 1 and not killed:
+            pids = task_pids("_render_images")
+            for pid in pids:
+                os.kill(pid, signal.SIGKILL)
+            killed.append((step.done, len(pids)))
+
+    distributed = run_steps(render_scene_steps_ray(scene_spec, tmp_path / "tinyray", workers=2), kill_the_workers)
+    assert killed and killed[0][0] < 5 and killed[0][1] >= 1, "no worker was killed mid-run"
+    counts = [step.done for step in seen]
+    assert counts == sorted(counts) and counts.count(5) == 1  # each image counted once, retried or not
+    assert_same_dataset(distributed, serial_scene)
+
+
+def test_render_scene_ray_without_the_extra_is_a_one_line_error(tmp_path):
+    (tmp_path / "scene.toml").write_text(SCENE_SPEC)
+    code = ("import sys; sys.modules['ray'] = None\n"
+            "from blender_addon.scenes.cli import main\n"
+            f"sys.exit(main([{str(tmp_path / 'scene.toml')!r}, '--out', {str(tmp_path / 'tinyray')!r}, '--ray']))")
+    result = subprocess.run([sys.executable, "-c", code], cwd=REPO, check=False, capture_output=True, text=True,
+                            timeout=300, env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert result.returncode == 2
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert lines == ["cnos-render-scene: error: --ray needs Ray: pip install 'opencnos[distributed]'"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scene.toml"]
+
+
+def test_ray_options_without_ray_are_refused_before_any_work(models, tmp_path, capsys):
+    from blender_addon.cli import main as onboard_main
+    from blender_addon.scenes.cli import main as render_scene_main
+
+    (tmp_path / "scene.toml").write_text(SCENE_SPEC)
+    assert onboard_main([str(models / "box.stl"), "--out", str(tmp_path / "pack"), "--keep-going"]) == 2
+    assert onboard_main([str(models / "box.stl"), "--out", str(tmp_path / "pack"), "--workers", "2"]) == 2
+    assert render_scene_main([str(tmp_path / "scene.toml"), "--out", str(tmp_path / "tinyray"), "--workers", "2"]) == 2
+    assert capsys.readouterr().err.splitlines() == ["cnos-onboard: error: --keep-going and --workers need --ray"] * 2 \
+        + ["cnos-render-scene: error: --workers needs --ray"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scene.toml"]
 
 
 @pytest.mark.slow
