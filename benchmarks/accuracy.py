@@ -12,6 +12,7 @@
 Rendered scenes, packs and banks are cached in WORK (default `.bench/` in the repository, git-ignored).
 Usage: python benchmarks/accuracy.py [--work DIR] [--tables ablation,scoring,real] [--scenes heldout,cluttered]
        [--proposers gt,classical,rgbd,rgbd+classical] [--images 12] [--views 42] [--sam2 MODEL]
+       [--descriptors efficientnet_lite0,dinov2_vits14]
 `dinov2_vits14` runs with random weights (no download here): it is a control that shows what the trained
 descriptor contributes, not DINOv2's accuracy. `--sam2 MODEL` adds SAM 2 proposals, also with random weights:
 its row checks the plumbing and gives the time, its AP says nothing about SAM 2.
@@ -149,6 +150,8 @@ def ablation_table(work: Path, args) -> None:
                                                                Sam2Config(model_type=args.sam2))
     rows = []
     for descriptor_name, weights in DESCRIPTORS.items():
+        if descriptor_name.split()[0] not in args.descriptors:
+            continue
         descriptor = build_descriptor(descriptor_name.split()[0], weights=weights)
         bank = build_bank(pack, descriptor, progress=False)
         segmenter = Segmenter(bank, proposer=None, descriptor=descriptor, config=SegmenterConfig())
@@ -314,15 +317,19 @@ def main() -> int:
     parser.add_argument("--images", type=int, default=12)
     parser.add_argument("--views", type=int, default=42)
     parser.add_argument("--samples", type=int, default=32)
+    parser.add_argument("--descriptors", default=",".join(name.split()[0] for name in DESCRIPTORS),
+                        help="descriptors of the ablation table")
     parser.add_argument("--sam2", choices=SAM2_MODEL_TYPES,
                         help="the ablation table also gets SAM 2 proposals (random weights)")
     args = parser.parse_args()
     args.scenes, args.proposers = args.scenes.split(","), args.proposers.split(",")
+    args.descriptors = args.descriptors.split(",")
     tables = args.tables.split(",")
     unknown = (sorted(set(tables) - set(TABLES)) + sorted(set(args.scenes) - set(SCENES))
-               + sorted(set(args.proposers) - set(SCORED_PROPOSERS)))
+               + sorted(set(args.proposers) - set(SCORED_PROPOSERS))
+               + sorted(set(args.descriptors) - {name.split()[0] for name in DESCRIPTORS}))
     if unknown:
-        parser.error(f"unknown table, scene or proposer: {', '.join(unknown)}")
+        parser.error(f"unknown table, scene, proposer or descriptor: {', '.join(unknown)}")
     args.work.mkdir(parents=True, exist_ok=True)
     print(f"work folder {args.work}, load average {os.getloadavg()[0]:.2f}")
     for name in tables:
