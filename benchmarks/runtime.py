@@ -123,11 +123,12 @@ def descriptor_timings(image: np.ndarray, repeats: int, device: str) -> None:
     descriptor.chunk_size = 32
     row("descriptors, float32, chunk 32", lambda: descriptor(crops))
     descriptor.chunk_size = 16
-    eager = descriptor.model
-    descriptor.model = torch.compile(eager)
+    model = descriptor.model  # the descriptors call model.forward_features, so that is what is compiled
+    model.forward_features = torch.compile(model.forward_features)
     compiled = row("descriptors, float32, torch.compile", lambda: descriptor(crops))
+    del model.forward_features  # back to the eager method
     print(f"{'':<44}largest difference {float((compiled - reference).abs().max()):.1e}")
-    descriptor.model, descriptor.half = eager, True
+    descriptor.half = True
     half = row("descriptors, --half", lambda: descriptor(crops))
     print(f"{'':<44}largest difference {float((half - reference).abs().max()):.1e}, smallest cosine "
           f"{float((half * reference).sum(dim=1).min()):.5f}")
