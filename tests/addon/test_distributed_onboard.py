@@ -165,14 +165,19 @@ def test_keep_going_commits_the_good_models_and_lists_the_failures(local_ray, mo
     assert leftovers(out) == []
 
 
+def without_ray(code: str) -> tuple[int, list[str]]:
+    """Exit status and non-blank stderr lines of `code` run in a fresh Python where `import ray` fails."""
+    result = subprocess.run([sys.executable, "-c", "import sys; sys.modules['ray'] = None\n" + code], cwd=REPO,
+                            check=False, capture_output=True, text=True, timeout=300,
+                            env={**os.environ, "PYTHONPATH": str(REPO)})
+    return result.returncode, [line for line in result.stderr.splitlines() if line.strip()]
+
+
 def test_ray_without_the_extra_is_a_one_line_error(models, tmp_path):
-    code = ("import sys; sys.modules['ray'] = None\n"
-            "from blender_addon.cli import main\n"
-            f"sys.exit(main([{str(models / 'box.stl')!r}, '--out', {str(tmp_path / 'pack')!r}, '--ray']))")
-    result = subprocess.run([sys.executable, "-c", code], cwd=REPO, check=False, capture_output=True, text=True,
-                            timeout=300, env={**os.environ, "PYTHONPATH": str(REPO)})
-    assert result.returncode == 2
-    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    returncode, lines = without_ray(
+        "from blender_addon.cli import main\n"
+        f"sys.exit(main([{str(models / 'box.stl')!r}, '--out', {str(tmp_path / 'pack')!r}, '--ray']))")
+    assert returncode == 2
     assert lines == ["cnos-onboard: error: --ray needs Ray: pip install 'opencnos[distributed]'"]
     assert not (tmp_path / "pack").exists()
 
@@ -264,13 +269,10 @@ def test_killed_scene_workers_are_retried_and_the_dataset_still_equals_the_seria
 
 def test_render_scene_ray_without_the_extra_is_a_one_line_error(tmp_path):
     (tmp_path / "scene.toml").write_text(SCENE_SPEC)
-    code = ("import sys; sys.modules['ray'] = None\n"
-            "from blender_addon.scenes.cli import main\n"
-            f"sys.exit(main([{str(tmp_path / 'scene.toml')!r}, '--out', {str(tmp_path / 'tinyray')!r}, '--ray']))")
-    result = subprocess.run([sys.executable, "-c", code], cwd=REPO, check=False, capture_output=True, text=True,
-                            timeout=300, env={**os.environ, "PYTHONPATH": str(REPO)})
-    assert result.returncode == 2
-    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    returncode, lines = without_ray(
+        "from blender_addon.scenes.cli import main\n"
+        f"sys.exit(main([{str(tmp_path / 'scene.toml')!r}, '--out', {str(tmp_path / 'tinyray')!r}, '--ray']))")
+    assert returncode == 2
     assert lines == ["cnos-render-scene: error: --ray needs Ray: pip install 'opencnos[distributed]'"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scene.toml"]
 
