@@ -1,7 +1,10 @@
 """Cycles set-up and one-render-per-view output: RGB, alpha mask, depth in mm and object index."""
 
+import atexit
 import math
 import os
+import shutil
+import socket
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -129,8 +132,39 @@ def _uncrop(plane: np.ndarray, box, width: int, height: int, fill: float) -> np.
     return full
 
 
+SCRATCH_PREFIX = "cnos_render_"
+_scratch: Path | None = None
+
+
+def _process_is_gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False
+
+
+def scratch_dir() -> Path:
+    """This process's folder for the per-view EXRs (`cnos_render_HOST_PID` in the system temp folder), removed
+    at exit. A SIGKILLed render cannot remove its EXR, so making the folder also removes those of this host's
+    processes that are gone."""
+    global _scratch
+    if _scratch is None or not _scratch.is_dir():
+        root, host = Path(tempfile.gettempdir()), socket.gethostname()
+        for folder in root.glob(f"{SCRATCH_PREFIX}{host}_*"):
+            pid = folder.name.rpartition("_")[2]
+            if pid.isdigit() and int(pid) != os.getpid() and _process_is_gone(int(pid)):
+                shutil.rmtree(folder, ignore_errors=True)
+        _scratch = root / f"{SCRATCH_PREFIX}{host}_{os.getpid()}"
+        _scratch.mkdir(exist_ok=True)
+        atexit.register(shutil.rmtree, _scratch, True)
+    return _scratch
+
+
 def _render_exr(scene) -> dict:
-    handle, path = tempfile.mkstemp(prefix="cnos_view_", suffix=".exr")
+    handle, path = tempfile.mkstemp(prefix="cnos_view_", suffix=".exr", dir=scratch_dir())
     os.close(handle)
     scene.render.filepath = path
     try:
