@@ -23,7 +23,11 @@ def _record(signum, frame) -> None:
 
 @contextlib.contextmanager
 def sigint_recorded() -> Iterator[None]:
-    """Install the handler for the duration of a command (main thread), then give the previous one back."""
+    """Install the handler for the duration of a command (main thread), then give the previous one back.
+    A SIGINT that is ignored (a background or nohup job) stays ignored."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        yield
+        return
     previous = signal.signal(signal.SIGINT, _record)
     _State.installed, _State.pending = True, False
     try:

@@ -57,7 +57,7 @@ def test_cli_rejects_a_view_count_that_is_not_an_icosphere(tmp_path):
 
 
 @pytest.mark.parametrize("delay", [0.0, 0.05, 0.15, 0.4])
-def test_ctrl_c_during_the_renders_says_interrupted_and_exits_130(tmp_path, delay):
+def test_ctrl_c_during_the_renders_says_interrupted_and_exits_130(tmp_path, delay, default_sigint):
     """SIGINT at several points of the renders (Cycles' Python callbacks would swallow a KeyboardInterrupt)."""
     model = tmp_path / "cube.glb"
     trimesh.creation.box((0.04, 0.02, 0.03)).export(model)
@@ -80,7 +80,15 @@ def test_ctrl_c_during_the_renders_says_interrupted_and_exits_130(tmp_path, dela
     assert sorted(path.name for path in tmp_path.iterdir()) == [".pack.lock", "cube.glb"]
 
 
-def test_sigint_during_a_render_is_raised_once_the_render_returns():
+@pytest.fixture
+def default_sigint():
+    """Python's own SIGINT handler, whatever the test runner was started with (a background job ignores SIGINT)."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
+def test_sigint_during_a_render_is_raised_once_the_render_returns(default_sigint):
     with sigint_recorded():
         finished = False
         with pytest.raises(KeyboardInterrupt), during_render():
@@ -92,6 +100,14 @@ def test_sigint_during_a_render_is_raised_once_the_render_returns():
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(5)
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_an_ignored_sigint_stays_ignored(default_sigint):
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # as in a nohup or background job
+    with sigint_recorded(), during_render():
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)
+    assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
 
 
 def test_obj_with_a_missing_texture_gives_one_error_line_without_blender_noise(tmp_path):
