@@ -2,8 +2,12 @@
 
 glibc raises its mmap threshold each time a large block is freed, so the chunked crops and activations of later
 chunks come from the heap, fragment it and are never returned: peak memory then grows with the proposal count
-(measured: +250 MB for 500 proposals with chunks of 16). A fixed threshold keeps large blocks in mmap, which
-goes back to the system on free.
+(measured: +250 MB for 500 proposals with chunks of 16). Fixed thresholds stop that: blocks of up to 16 MiB
+come from the heap and are reused chunk after chunk, larger ones are mapped and go back to the system on free,
+and up to 32 MiB of free heap is kept rather than trimmed. Measured (`benchmarks/runtime.py --only memory`):
+peak RSS for 500 vs 50 proposals 1.08x (EfficientNet-Lite0) and 1.07x (ViT-S). The 1 MiB threshold used before
+kept the peak as flat but mapped every activation afresh: its page faults made the descriptors 1.5x
+(EfficientNet-Lite0) and 1.2x (ViT-S) slower, most of it system time. At 64 MiB the peak grew 1.12x.
 """
 
 from __future__ import annotations
@@ -12,13 +16,14 @@ import ctypes
 import ctypes.util
 import functools
 
-M_MMAP_THRESHOLD = -3  # glibc <malloc.h>
-MMAP_THRESHOLD_BYTES = 1 << 20
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc <malloc.h>
+MMAP_THRESHOLD_BYTES = 16 << 20
+TRIM_THRESHOLD_BYTES = 32 << 20
 
 
 @functools.cache
 def fix_mmap_threshold() -> bool:
-    """Set glibc's mmap threshold once per process (no-op where libc is not glibc); True when it was set."""
+    """Set glibc's mmap and trim thresholds once per process (no-op where libc is not glibc); True when set."""
     name = ctypes.util.find_library("c")
     if name is None:
         return False
@@ -26,4 +31,5 @@ def fix_mmap_threshold() -> bool:
         mallopt = ctypes.CDLL(name).mallopt
     except (OSError, AttributeError):
         return False
-    return bool(mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES))
+    return bool(mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)) and bool(mallopt(M_TRIM_THRESHOLD,
+                                                                                   TRIM_THRESHOLD_BYTES))
