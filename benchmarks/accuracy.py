@@ -56,7 +56,7 @@ from cnos_runtime.images import load_rgb  # noqa: E402
 from cnos_runtime.infer_bop import target_images  # noqa: E402
 from cnos_runtime.matching import match  # noqa: E402
 from cnos_runtime.memory import fix_mmap_threshold  # noqa: E402
-from cnos_runtime.preprocess import geometry_boxes, reference_round_trip  # noqa: E402
+from cnos_runtime.preprocess import geometry_boxes, proposal_image  # noqa: E402
 from cnos_runtime.proposals import build_proposer  # noqa: E402
 from cnos_runtime.proposals.filter import filter_proposals  # noqa: E402
 from cnos_runtime.results import detection_entries, write_results_atomic  # noqa: E402
@@ -110,8 +110,7 @@ def describe_proposals(segmenter: Segmenter, layout, proposer_name: str, propose
         context = {"scene_id": scene_id, "image_id": im_id} if proposer_name == "gt" else {}
         start = time.perf_counter()
         geometry = segmenter.preprocess.geometry
-        if geometry == "cnos":
-            image = reference_round_trip(image)
+        image = proposal_image(image, geometry)
         proposals = filter_proposals(proposer(image, **context), segmenter.config.proposal_filter, geometry)
         query = segmenter.describe(image, proposals.regions)
         described.append((scene_id, im_id, proposals, query, time.perf_counter() - start))
@@ -207,8 +206,7 @@ def scoring_rows(work: Path, scene: str, bank, descriptor, args) -> list[tuple]:
         proposed, walls, cpus = {}, [], []
         for (scene_id, im_id), (image, depth, K) in frames.items():
             wall, cpu = time.perf_counter(), time.process_time()
-            if bank.preprocess_config.geometry == "cnos":  # the image the segmenter gives its proposer
-                image = reference_round_trip(image)
+            image = proposal_image(image, bank.preprocess_config.geometry)  # as the segmenter gives it
             proposed[scene_id, im_id] = proposer(image, depth=depth, K=K, scene_id=scene_id, image_id=im_id)
             walls.append(time.perf_counter() - wall)
             cpus.append(time.process_time() - cpu)
@@ -285,8 +283,7 @@ def real_table(work: Path, args) -> None:
         wall, cpu = time.perf_counter(), time.process_time()
         detections = segmenter.segment(image, depth=depth, K=K)
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-        proposals = proposer(reference_round_trip(image) if bank.preprocess_config.geometry == "cnos" else image,
-                             depth=depth, K=K)
+        proposals = proposer(proposal_image(image, bank.preprocess_config.geometry), depth=depth, K=K)
         best = float(mask_ious(proposals.masks, reference).max()) if len(proposals) else 0.0
         ours = detections.obj_ids == LM_OBJ_ID
         if ours.any():

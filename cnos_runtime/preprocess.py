@@ -59,6 +59,11 @@ def normalise(images: torch.Tensor) -> torch.Tensor:
     return (images - mean) / std
 
 
+def proposal_image(image: np.ndarray, geometry: str) -> np.ndarray:
+    """The image the proposer is given: after the reference's round trip with the `cnos` geometry, else as is."""
+    return reference_round_trip(image) if geometry == "cnos" else image
+
+
 def reference_round_trip(image: np.ndarray, rows_at_once: int = 512) -> np.ndarray:
     """The reference's image round trip before proposals: float32 ImageNet normalisation, its inverse
     (torchvision's Normalize with mean -m/s, std 1/s), clip to [0, 1], x 255, truncate to uint8.

@@ -18,7 +18,7 @@ from .depth import DepthError, check_depth, check_depth_in_masks
 from .descriptors import build_descriptor
 from .descriptors.base import synchronize
 from .matching import match
-from .preprocess import crop_regions, geometry_boxes, reference_round_trip
+from .preprocess import crop_regions, geometry_boxes, proposal_image
 from .proposals import DEFAULT_PROPOSER, Proposals, build_proposer, check_image
 from .proposals.base import MaskRegions
 from .proposals.filter import filter_proposals
@@ -115,8 +115,7 @@ class Segmenter:
             raise DepthError(f"the {type(self.proposer).__name__} proposer needs depth and K; none were given")
         start = time.perf_counter()
         geometry = self.preprocess.geometry
-        if geometry == "cnos":
-            image = reference_round_trip(image)
+        image = proposal_image(image, geometry)
         proposals = filter_proposals(self.proposer(image, **context), self.config.proposal_filter, geometry)
         if depth is not None:
             check_depth_in_masks(depth, proposals.masks)

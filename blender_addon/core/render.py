@@ -138,11 +138,11 @@ _scratch: Path | None = None
 
 def _process_is_gone(pid: int) -> bool:
     try:
-        os.kill(pid, 0)
+        os.kill(pid, 0)  # signal 0: only checks that the process exists
     except ProcessLookupError:
         return True
-    except PermissionError:
-        return False
+    except PermissionError:  # it exists, owned by someone else
+        pass
     return False
 
 
