@@ -76,28 +76,54 @@ def _int_keyed(path: Path, data: Any) -> dict[int, Any]:
         raise CnosError(f"{path}: keys must be integer ids ({error})") from None
 
 
-def _matrix(path: Path, entry: dict, key: str, shape: tuple[int, ...], where: str) -> np.ndarray:
+def checked_matrix(path: Path, entry: dict, key: str, shape: tuple[int, ...], where: str = "") -> np.ndarray:
+    """entry[key] as a float64 array of `shape`; CnosError naming the file (and `where` in it) and the field
+    when it is missing, of another size or not finite."""
+    field, count = f"{where} '{key}'" if where else f"'{key}'", len(np.empty(shape).ravel())
+    if key not in entry:
+        raise CnosError(f"{path}: {where or 'the entry'} lacks '{key}'")
     try:
-        return np.asarray(entry[key], dtype=np.float64).reshape(shape)
-    except KeyError:
-        raise CnosError(f"{path}: {where} lacks '{key}'") from None
+        matrix = np.asarray(entry[key], dtype=np.float64).reshape(shape)
     except (ValueError, TypeError):
-        raise CnosError(f"{path}: {where} '{key}' is not {len(np.empty(shape).ravel())} numbers") from None
+        raise CnosError(f"{path}: {field} must be {count} finite numbers") from None
+    if not np.isfinite(matrix).all():
+        raise CnosError(f"{path}: {field} must be {count} finite numbers, got {matrix.ravel().tolist()}")
+    return matrix
+
+
+def checked_number(path: Path, key: str, value: Any, where: str = "", positive: bool = True) -> float:
+    """`value` as a float; CnosError naming the file (and `where` in it) and the field unless it is a finite
+    number, above zero if `positive` (JSON parsers accept Infinity and NaN)."""
+    field = f"{where} '{key}'" if where else f"'{key}'"
+    kind = "a finite positive number" if positive else "a finite number"
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise CnosError(f"{path}: {field} must be {kind}, got {value!r}") from None
+    if not np.isfinite(number) or (positive and number <= 0):
+        raise CnosError(f"{path}: {field} must be {kind}, got {number:g}")
+    return number
 
 
 def load_scene_camera(path: str | Path) -> dict[int, dict[str, Any]]:
-    """scene_camera.json -> {im_id: {"cam_K": 3x3, "depth_scale": float, "cam_R_w2c"?: 3x3, "cam_t_w2c"?: (3,)}}."""
+    """scene_camera.json -> {im_id: {"cam_K": 3x3, "depth_scale": float, "cam_R_w2c"?: 3x3, "cam_t_w2c"?: (3,)}}.
+    Matrices must be finite, depth_scale (default 1) and K's focal lengths finite and positive."""
     path = Path(path)
     cameras = {}
     for im_id, entry in _int_keyed(path, load_json(path)).items():
         where = f"image {im_id}"
+        if not isinstance(entry, dict):
+            raise CnosError(f"{path}: {where} must be a JSON object with cam_K and depth_scale")
         camera = dict(entry)
-        camera["cam_K"] = _matrix(path, entry, "cam_K", (3, 3), where)
-        camera["depth_scale"] = float(entry.get("depth_scale", 1.0))
+        camera["cam_K"] = checked_matrix(path, entry, "cam_K", (3, 3), where)
+        if not (camera["cam_K"][0, 0] > 0 and camera["cam_K"][1, 1] > 0):
+            raise CnosError(f"{path}: {where} 'cam_K' must have positive focal lengths (fx {camera['cam_K'][0, 0]:g}, "
+                            f"fy {camera['cam_K'][1, 1]:g})")
+        camera["depth_scale"] = checked_number(path, "depth_scale", entry.get("depth_scale", 1.0), where)
         if "cam_R_w2c" in entry:
-            camera["cam_R_w2c"] = _matrix(path, entry, "cam_R_w2c", (3, 3), where)
+            camera["cam_R_w2c"] = checked_matrix(path, entry, "cam_R_w2c", (3, 3), where)
         if "cam_t_w2c" in entry:
-            camera["cam_t_w2c"] = _matrix(path, entry, "cam_t_w2c", (3,), where)
+            camera["cam_t_w2c"] = checked_matrix(path, entry, "cam_t_w2c", (3,), where)
         cameras[im_id] = camera
     return cameras
 
@@ -117,8 +143,8 @@ def load_scene_gt(path: str | Path) -> dict[int, list[dict[str, Any]]]:
             parsed.append({
                 **entry,
                 "obj_id": int(entry["obj_id"]),
-                "cam_R_m2c": _matrix(path, entry, "cam_R_m2c", (3, 3), where),
-                "cam_t_m2c": _matrix(path, entry, "cam_t_m2c", (3,), where),
+                "cam_R_m2c": checked_matrix(path, entry, "cam_R_m2c", (3, 3), where),
+                "cam_t_m2c": checked_matrix(path, entry, "cam_t_m2c", (3,), where),
             })
         scene_gt[im_id] = parsed
     return scene_gt

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .bop_io import load_json, read_depth
+from .bop_io import checked_matrix, checked_number, load_json, read_depth
 from .errors import CnosError
 
 
@@ -75,24 +75,22 @@ def check_depth_in_masks(depth: np.ndarray, masks: torch.Tensor) -> None:
 
 def read_camera(path: str | Path) -> tuple[np.ndarray, float]:
     """(K, depth_scale) from a BOP `camera.json` (fx, fy, cx, cy, depth_scale) or one BOP scene_camera entry
-    (cam_K, depth_scale); raises CnosError naming the file."""
+    (cam_K, depth_scale); raises CnosError naming the file and the field (values must be finite, depth_scale
+    and the focal lengths positive)."""
     path = Path(path)
     camera = load_json(path)
     if not isinstance(camera, dict):
         raise CnosError(f"{path}: expected a JSON object with cam_K (or fx, fy, cx, cy) and depth_scale")
-    try:
-        if "cam_K" in camera:
-            K = np.asarray(camera["cam_K"], dtype=np.float64).reshape(3, 3)
-        elif all(key in camera for key in ("fx", "fy", "cx", "cy")):
-            K = np.array([[camera["fx"], 0, camera["cx"]], [0, camera["fy"], camera["cy"]], [0, 0, 1]], np.float64)
-        else:
-            raise CnosError(f"{path}: no camera intrinsics: expected 'cam_K' (a scene_camera entry) or "
-                            "'fx', 'fy', 'cx', 'cy' (a BOP camera.json); for a scene_camera.json pass one entry")
-        depth_scale = float(camera.get("depth_scale", 1.0))
-    except (TypeError, ValueError):
-        raise CnosError(f"{path}: cam_K must be 9 numbers and depth_scale a number") from None
-    if not depth_scale > 0:
-        raise CnosError(f"{path}: depth_scale must be positive, got {depth_scale}")
+    if "cam_K" in camera:
+        K = checked_matrix(path, camera, "cam_K", (3, 3))
+    elif all(key in camera for key in ("fx", "fy", "cx", "cy")):
+        fx, fy = (checked_number(path, key, camera[key]) for key in ("fx", "fy"))
+        cx, cy = (checked_number(path, key, camera[key], positive=False) for key in ("cx", "cy"))
+        K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], np.float64)
+    else:
+        raise CnosError(f"{path}: no camera intrinsics: expected 'cam_K' (a scene_camera entry) or "
+                        "'fx', 'fy', 'cx', 'cy' (a BOP camera.json); for a scene_camera.json pass one entry")
+    depth_scale = checked_number(path, "depth_scale", camera.get("depth_scale", 1.0))
     with naming(path):
         return check_K(K, "K"), depth_scale
 

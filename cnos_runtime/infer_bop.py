@@ -1,7 +1,8 @@
 """The target images of a BOP dataset split as segmentation jobs, and where their results go.
 
 With depth, each job also gets the image's depth PNG and its scene_camera.json entry (cam_K, depth_scale);
-an image without a depth file is segmented from RGB alone unless depth is required.
+an image without a depth file is segmented from RGB alone unless depth is required, when the first missing
+depth file is refused before any job is made.
 """
 
 from __future__ import annotations
@@ -22,12 +23,15 @@ def target_images(targets: list[dict]) -> list[tuple[int, int]]:
 def dataset_jobs(layout: bop_io.DatasetLayout, images: list[tuple[int, int]], depth: bool = False,
                  require_depth: bool = False) -> list[ImageJob]:
     """One job per (scene_id, im_id); overlays are named SCENE_IMAGE. With `depth`, jobs carry the image's
-    depth PNG (where it exists; everywhere with `require_depth`), K and depth_scale from scene_camera.json."""
+    depth PNG (where it exists; with `require_depth` a missing one raises CnosError naming it), K and
+    depth_scale from scene_camera.json."""
     jobs, cameras = [], {}
     for scene_id, im_id in images:
         job = ImageJob(layout.image_path(scene_id, im_id), scene_id, im_id, f"{scene_id:06d}_{im_id:06d}")
         depth_path = layout.depth_path(scene_id, im_id)
-        if depth and (require_depth or depth_path.is_file()):
+        if depth and require_depth and not depth_path.is_file():
+            raise CnosError(f"{depth_path}: file not found (the proposer needs depth for every image)")
+        if depth and depth_path.is_file():
             if scene_id not in cameras:
                 cameras[scene_id] = bop_io.load_scene_camera(layout.scene_camera_path(scene_id))
             camera = cameras[scene_id].get(im_id)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import sys
 from pathlib import Path
 
 from ..bop_io import TARGETS_FILE
@@ -32,7 +33,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--method", required=True, help="method name for the results file (no '_')")
     parser.add_argument("--out", type=Path, required=True, help="folder for METHOD_DATASET-SPLIT.json")
     add_segmenter_arguments(parser)
+    parser.add_argument("--allow-missing-depth", action="store_true",
+                        help="with --scoring sam6d: score images that have no depth file without depth (by the "
+                             "formula without the geometric score) instead of refusing the dataset")
     parser.add_argument("--resume", action="store_true", help="keep the images checkpointed by a stopped run")
+    parser.add_argument("--redo-corrupt", action="store_true",
+                        help="with --resume: delete corrupt checkpoints and segment their images again "
+                             "(default: refuse them, naming the first)")
     parser.add_argument("--ray", nargs="?", const="local", metavar="auto|ADDRESS",
                         help="run on Ray: alone, a Ray runtime started here; auto or HOST:PORT, a running cluster")
     parser.add_argument("--workers", type=int, help="Ray actors (default: one per CPU of the Ray cluster)")
@@ -70,6 +77,27 @@ def checkpoint_settings(args: argparse.Namespace) -> dict:
             "overlays": None if args.vis is None else dataclasses.asdict(overlay_from_args(args))}
 
 
+def check_dataset_depth(args: argparse.Namespace, layout, images: list[tuple[int, int]]) -> None:
+    """Before any work, for --scoring sam6d (which scores an image with depth by another formula than one
+    without): the scene_camera.json entries of the images with depth are checked, and images without a depth
+    file refuse the dataset naming the first, unless --allow-missing-depth, which says how many there are."""
+    from ..infer_bop import dataset_jobs
+
+    if args.scoring != "sam6d":
+        if args.allow_missing_depth:
+            raise CnosError("--allow-missing-depth is for --scoring sam6d")
+        return
+    missing = [job for job in dataset_jobs(layout, images, depth=True) if job.depth_path is None]
+    if not missing:
+        return
+    first = layout.depth_path(missing[0].scene_id, missing[0].image_id)
+    count = f"{len(missing)} of the {len(images)} target images {'has' if len(missing) == 1 else 'have'} no depth"
+    if not args.allow_missing_depth:
+        raise CnosError(f"{first}: file not found ({count}); --scoring sam6d would score those without depth, by "
+                        "another formula than the rest: add the depth files, or pass --allow-missing-depth")
+    print(f"cnos infer-bop: {count} (the first: {first}); they are scored without depth", file=sys.stderr)
+
+
 def check_ray_arguments(args: argparse.Namespace) -> None:
     """Before any work: --workers and --gpus-per-worker need --ray, and valid values; a --ray address must
     answer; with --ray, --device cuda and --gpus-per-worker go together."""
@@ -94,13 +122,20 @@ def run(args: argparse.Namespace) -> int:
     from ..infer_bop import dataset_jobs, results_path, target_images
 
     check_ray_arguments(args)
+    if args.redo_corrupt and not args.resume:
+        raise CnosError("--redo-corrupt is for --resume")
     layout = DatasetLayout(args.dataset, args.split, args.sensor)
     out = results_path(args.out, args.method, layout)
     check_outputs(out, args.vis)
     images = target_images(load_targets(layout.targets_path(args.targets)))
     check_images([job.path for job in dataset_jobs(layout, images)])
+    check_dataset_depth(args, layout, images)
     checkpoints = Checkpoints(out, checkpoint_settings(args), resume=args.resume)
-    todo = [(scene_id, im_id) for scene_id, im_id in images if not checkpoints.is_done(scene_id, im_id)]
+    done, redone = checkpoints.done(images, redo_corrupt=args.redo_corrupt)
+    if redone:
+        print(f"cnos infer-bop: {len(redone)} corrupt checkpoint(s) deleted (the first: {redone[0]}); their images "
+              "are segmented again", file=sys.stderr)
+    todo = [image for image in images if image not in done]
     gt, desc, resumed = args.proposals == "gt", f"infer {layout.name}/{layout.split}", len(images) - len(todo)
     overlay = None if args.vis is None else overlay_from_args(args)
     if args.ray is None:

@@ -44,7 +44,7 @@ def test_missing_and_malformed_files_name_the_file(tmp_path):
     with pytest.raises(CnosError, match="scene_gt.json: invalid JSON"):
         bop_io.load_scene_gt(bad)
     short = write(tmp_path / "scene_camera.json", {"0": {"cam_K": [1, 2, 3]}})
-    with pytest.raises(CnosError, match="image 0 'cam_K' is not 9 numbers"):
+    with pytest.raises(CnosError, match="image 0 'cam_K' must be 9 finite numbers"):
         bop_io.load_scene_camera(short)
     info = write(tmp_path / "info" / "scene_gt_info.json", {"0": [{"bbox_obj": [0, 0, 1, 1]}]})
     with pytest.raises(CnosError, match="instance 0 lacks"):

@@ -143,6 +143,58 @@ def test_resume_skips_checkpointed_images(dataset_and_bank, serial, tmp_path):
     assert_same_results([r for r in results if r["image_id"] != 1], [r for r in serial if r["image_id"] != 1])
 
 
+def test_a_corrupt_checkpoint_is_refused_before_any_work_and_redo_corrupt_segments_only_its_image(
+        dataset_and_bank, serial, tmp_path, capsys):
+    root, bank = dataset_and_bank
+    checkpoints = stopped_run(root, bank, tmp_path, serial)
+    part = checkpoints.path(0, 2)
+    part.write_bytes(part.read_bytes()[:20])  # as a disk fault would leave it
+    with pytest.raises(CnosError) as refused:
+        infer(root, bank, tmp_path, "--resume")
+    message = str(refused.value)
+    assert message.startswith(f"{part}: corrupt checkpoint (invalid JSON") and "delete it" in message
+    assert "--resume --redo-corrupt" in message
+    assert sorted(path.name for path in checkpoints.folder.glob("0*.json")) == [  # no image was segmented
+        f"000000_{im_id:06d}.json" for im_id in range(3)]
+    assert not (tmp_path / RESULTS).exists()
+    with pytest.raises(CnosError, match="--redo-corrupt is for --resume"):
+        infer(root, bank, tmp_path, "--redo-corrupt")
+    capsys.readouterr()
+    assert infer(root, bank, tmp_path, "--resume", "--redo-corrupt") == 0
+    assert f"1 corrupt checkpoint(s) deleted (the first: {part})" in capsys.readouterr().err
+    timings = json.loads((tmp_path / RESULTS).with_suffix(".timings.json").read_text())
+    assert [t.get("resumed", False) for t in timings] == [True, True] + [False] * (IMAGES - 2)  # image 2 redone
+    results = load_results(tmp_path)
+    assert [r["score"] for r in results if r["image_id"] == 1] == [0.123456]  # kept
+    assert_same_results([r for r in results if r["image_id"] != 1], [r for r in serial if r["image_id"] != 1])
+
+
+@pytest.mark.parametrize("damage, reason", [
+    ("list", "not an object of entries and timing"), ("other image", "not all of scene 0 image 1"),
+    ("no overlay", "its overlay"), ("settings", "settings.json: invalid JSON"),
+])
+def test_every_kind_of_corrupt_checkpoint_is_named(tmp_path, damage, reason):
+    settings = {"threshold": 0.5, "overlays": {"top_per_object": 1}}
+    checkpoints = Checkpoints(tmp_path / RESULTS, settings)
+    for im_id in range(2):
+        checkpoints.save(ImageResult(0, im_id, [{"scene_id": 0, "image_id": im_id}], {}, f"000000_{im_id:06d}", b"png"))
+    part = checkpoints.path(0, 1)
+    if damage == "list":
+        part.write_text("[]")
+    elif damage == "other image":
+        part.write_text(json.dumps({"entries": [{"scene_id": 0, "image_id": 0}], "timing": {}}))
+    elif damage == "no overlay":
+        (checkpoints.overlays.folder / "000000_000001.png").unlink()
+    else:
+        (checkpoints.folder / "settings.json").write_text("{")
+    with pytest.raises(CnosError, match=re.escape(reason)) as refused:
+        Checkpoints(tmp_path / RESULTS, settings, resume=True).done([(0, 0), (0, 1)])
+    assert str(refused.value).startswith(str(part if damage != "settings" else checkpoints.folder / "settings.json"))
+    if damage != "settings":
+        resumed = Checkpoints(tmp_path / RESULTS, settings, resume=True)
+        assert resumed.done([(0, 0), (0, 1)], redo_corrupt=True) == ({(0, 0)}, [part]) and not part.exists()
+
+
 def test_without_resume_checkpoints_are_discarded_and_other_settings_are_refused(dataset_and_bank, serial,
                                                                                   tmp_path):
     root, bank = dataset_and_bank
@@ -166,7 +218,8 @@ def bar_counts(stderr: str) -> list[int]:
 
 def test_a_setting_missing_from_older_checkpoints_counts_as_off(tmp_path):
     Checkpoints(tmp_path / RESULTS, {"threshold": 0.5}).save(ImageResult(0, 0, [], {}))
-    assert Checkpoints(tmp_path / RESULTS, {"threshold": 0.5, "overlays": None}, resume=True).is_done(0, 0)
+    resumed = Checkpoints(tmp_path / RESULTS, {"threshold": 0.5, "overlays": None}, resume=True)
+    assert resumed.done([(0, 0), (0, 1)]) == ({(0, 0)}, [])
     with pytest.raises(CnosError, match=r"other settings \(overlays\)"):
         Checkpoints(tmp_path / RESULTS, {"threshold": 0.5, "overlays": {"top_per_object": 1}}, resume=True)
 
