@@ -4,12 +4,15 @@ The driver hands out image jobs, receives each image's result (its BOP entries a
 overlay PNG) as it is done, passes it on (infer-bop checkpoints and stages it, as for a serial run) and feeds
 the one progress bar. Actors write no files. An actor whose process dies is restarted by Ray and its
 unfinished calls are retried there; results are keyed by image, so a retried image replaces its own
-checkpoint and is never counted twice. Ray is imported lazily: without the `distributed` extra only `--ray`
-fails, with a one-line error.
+checkpoint and is never counted twice; the driver says so in one line (an actor built again by Ray tells it
+so with its results). Ray's own messages to the driver (the raylet's notes on dead workers and retried tasks)
+are not printed: the program's stderr is its bar and its own lines. Ray is imported lazily: without the
+`distributed` extra only `--ray` fails, with a one-line error.
 """
 
 from __future__ import annotations
 
+import os
 import socket
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -27,12 +30,20 @@ ADDRESS_TIMEOUT = 5.0
 """Seconds a HOST:PORT address has to accept a connection."""
 ACTOR_RESTARTS = 3
 """How often a dead actor is restarted (and its images retried) before the run fails."""
+QUIET_DRIVER = {"RAY_DEDUP_LOGS": "1", "RAY_DEDUP_LOGS_SKIP_REGEX": "."}
+"""Environment that makes Ray's log deduplicator drop every line the raylet sends the driver (Ray reads it when
+it is imported; a variable already set is kept)."""
+RESTARTED = "cnos infer-bop: a Ray worker died; Ray restarted it and retried its unfinished images"
+"""The line said once for each actor Ray restarts."""
 MakeJobs = Callable[..., list[ImageJob]]
 """make_jobs(segmenter, images=[(scene_id, im_id), ...]) -> the images' ImageJobs (with depth if it uses it)."""
 
 
 def import_ray():
-    """The ray module, or CnosError saying which extra to install."""
+    """The ray module, or CnosError saying which extra to install; imported first here, it prints none of the
+    raylet's messages (QUIET_DRIVER)."""
+    for name, value in QUIET_DRIVER.items():
+        os.environ.setdefault(name, value)
     try:
         import ray
         import ray.util  # ActorPool
@@ -98,19 +109,23 @@ def pool_size(resources: dict, workers: int | None, gpus_per_worker: float) -> i
 class SegmenterWorker:
     """One Ray actor: builds its segmenter on its first image (so that a bad bank or weights file comes back as
     that error, not as a dead actor), then segments the images it is given, as jobs made by `make_jobs`, with
-    their overlays if `overlay` is given."""
+    their overlays if `overlay` is given. Each result comes with the actor's process id and whether Ray has
+    restarted this actor (after its process died)."""
 
     def __init__(self, make_segmenter: Callable[[], object], make_jobs: MakeJobs, pass_image_ids: bool,
                  overlay: OverlayConfig | None):
+        import ray
+
         self.make_segmenter, self.make_jobs, self.segmenter = make_segmenter, make_jobs, None
         self.pass_image_ids, self.overlay = pass_image_ids, overlay
+        self.process = (os.getpid(), bool(ray.get_runtime_context().was_current_actor_reconstructed))
 
-    def segment(self, image: tuple[int, int]) -> ImageResult:
+    def segment(self, image: tuple[int, int]) -> tuple[tuple[int, bool], ImageResult]:
         if self.segmenter is None:
             fix_mmap_threshold()  # as the `cnos` entry point does
             self.segmenter = self.make_segmenter()
         (job,) = self.make_jobs(self.segmenter, images=[image])
-        return segment_job(self.segmenter, job, self.pass_image_ids, self.overlay)
+        return self.process, segment_job(self.segmenter, job, self.pass_image_ids, self.overlay)
 
 
 def segment_images_ray(make_segmenter: Callable[[], object], make_jobs: MakeJobs, images: list[tuple[int, int]],
@@ -131,14 +146,17 @@ def segment_images_ray(make_segmenter: Callable[[], object], make_jobs: MakeJobs
         actor_class = ray.remote(SegmenterWorker).options(
             num_cpus=1, num_gpus=gpus_per_worker, max_restarts=ACTOR_RESTARTS, max_task_retries=ACTOR_RESTARTS)
         actors = [actor_class.remote(make_segmenter, make_jobs, pass_image_ids, overlay) for _ in range(count)]
-        pool, in_flight = ray.util.ActorPool(actors), []
+        pool, in_flight, restarted = ray.util.ActorPool(actors), [], set()
 
         def submit(actor, image):
             in_flight.append(actor.segment.remote(image))
             return in_flight[-1]
 
         try:
-            for result in pool.map_unordered(submit, images):
+            for (pid, was_restarted), result in pool.map_unordered(submit, images):
+                if was_restarted and pid not in restarted:
+                    restarted.add(pid)
+                    tqdm.write(RESTARTED)
                 if verbose:
                     tqdm.write(timing_line(result.timing))
                 on_result(result)

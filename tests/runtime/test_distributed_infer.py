@@ -337,8 +337,9 @@ def test_each_actor_builds_its_segmenter_once(local_ray, dataset_and_bank, tmp_p
     assert len(pids) == len(set(pids)) == 2  # one build in each of the two actors, for eight images
 
 
-def actor_pids() -> list[int]:
-    """Processes of this user's live SegmenterWorker actors (Ray names them ray::SegmenterWorker)."""
+def actor_pids(ancestor: int | None = None) -> list[int]:
+    """Processes of this user's live SegmenterWorker actors (Ray names them ray::SegmenterWorker); with
+    `ancestor`, only those descending from that process (the Ray runtime a `--ray` run started)."""
     pids = []
     for entry in Path("/proc").iterdir():
         try:
@@ -346,7 +347,19 @@ def actor_pids() -> list[int]:
                 pids.append(int(entry.name))
         except OSError:
             continue
-    return pids
+    return [pid for pid in pids if ancestor is None or ancestor in ancestors(pid)]
+
+
+def ancestors(pid: int) -> list[int]:
+    """The parent, grandparent, ... of a process (empty once it is gone)."""
+    chain = []
+    while pid > 1:
+        try:
+            pid = int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            break
+        chain.append(pid)
+    return chain
 
 
 @pytest.mark.slow
@@ -376,6 +389,38 @@ def test_a_killed_worker_has_its_images_retried_and_the_results_equal_the_serial
     pairs = [(r["image_id"], r["category_id"], r["score"]) for r in results]
     assert len(pairs) == len(set(pairs))  # no image counted twice
     assert overlay_files(tmp_path / "vis") == serial_overlays
+
+
+@pytest.mark.slow
+def test_cli_a_killed_worker_is_one_line_of_stderr_and_the_results_equal_the_serial_run(
+        dataset_and_bank, serial, tmp_path):
+    root, bank = dataset_and_bank
+    command = [sys.executable, "-m", "cnos_runtime.cli", "infer-bop", root, "--bank", bank, "--proposals", "gt",
+               "--method", "cnosgt", "--out", tmp_path, "--ray", "--workers", "2"]
+    process = subprocess.Popen([str(a) for a in command], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+    output = {}
+    reader = threading.Thread(target=lambda: output.update(zip(("out", "err"), process.communicate(), strict=True)))
+    reader.start()
+    parts, killed, deadline = tmp_path / f".{RESULTS}.parts", None, time.monotonic() + 400
+    try:
+        while killed is None and process.poll() is None and time.monotonic() < deadline:
+            done = len(list(parts.glob("0*.json"))) if parts.is_dir() else 0
+            pids = actor_pids(ancestor=process.pid)
+            if done >= 1 and pids:  # mid-run: one image checkpointed, the others not yet
+                os.kill(pids[0], signal.SIGKILL)
+                killed = done
+            time.sleep(0.01)
+        reader.join(timeout=max(1.0, deadline - time.monotonic()))
+    finally:
+        if process.poll() is None:
+            process.kill()
+        reader.join()
+    assert killed is not None and killed < IMAGES, "no worker was killed mid-run"
+    assert process.returncode == 0, output["err"]
+    lines = [line for line in re.split(r"[\r\n]", output["err"]) if line.strip() and not line.startswith("infer ")]
+    assert lines == ["cnos infer-bop: a Ray worker died; Ray restarted it and retried its unfinished images"]
+    assert_same_results(load_results(tmp_path), serial)
 
 
 def test_ray_without_the_extra_is_a_one_line_error(dataset_and_bank, tmp_path):
