@@ -1,32 +1,31 @@
-"""Behaviour is unchanged: a tiny pack and a tiny scene dataset hash to the digests of renders_before.json.
+"""Behaviour is unchanged: a tiny pack and a tiny scene dataset equal the reference renders in renders_before/.
 
-renders_before.json holds the sha256 of every file, rendered by this module's `render_pack` and `render_dataset`
-on the code before the restructuring of issue 7 (commit a182574), except the pack's RGB images and contact
-sheet, re-hashed for issue 12's render of the model's box only (masks, depth and JSON stayed byte-identical;
-test_render_shortcuts.py bounds the RGB change), and for issue 10's intended changes (boxes as calc_2d_bbox in
-scene_gt_info.json; new scene_gt_coco.json and test_targets_bop24.json; pack version 2 with BOP mask names, the
-masks moved byte for byte, pack.json records the version and depth_png; dataset models centred on their
-bounding box, with normals, textured ones with texture_u/v and their PNG, so models/ and scene_gt.json; the
-pack's model with vertex normals too, for bop_toolkit's vispy renderer; every other file kept its digest).
-Regenerate it only for an intended change, with
-`PYTHONPATH=$PWD python tests/addon/test_render_unchanged.py` (it rewrites the JSON). Cycles output was
-bit-identical run to run on this machine (checked by rendering twice), so every file, RGB included, is compared
-byte for byte. The one volatile value, render_info.json's absolute spec path, is replaced by the file name.
+`renders_before/{pack,dataset}` hold the files these renders produced on the code of commit 6b57604, whose files
+agreed byte for byte with the renders of the code before the restructuring of issue 7 (a182574, with the intended
+changes since) on an Intel CPU, except the ones whose floats differ in their last bits on an AMD CPU. Renders are
+compared by what matters, with tolerances that hold on any CPU (`helpers.render_compare`): numbers within 1e-6
+relative or 1e-4 absolute, masks equal but for a few edge pixels, RGB at a PSNR of at least 40 dB, everything else
+byte for byte. A camera shifted by one pixel fails the comparison (the last test), so it still catches a change.
+Regenerate the references only for an intended change, with
+`PYTHONPATH=$PWD python tests/addon/test_render_unchanged.py`.
+The one volatile value, render_info.json's absolute spec path, is replaced by the file name.
 """
 
-import hashlib
 import json
+import shutil
 from pathlib import Path
 
 import bpy
 import pytest
+from helpers.render_compare import compare_trees
 
 from blender_addon.cli import main as onboard_cli
+from blender_addon.core import camera as camera_maths
 from blender_addon.scenes.cli import main as scene_cli
 
 ASSETS = Path(__file__).resolve().parents[2] / "scenes" / "assets"
-DIGESTS = Path(__file__).with_name("renders_before.json")
-RECORDED_WITH = (5, 0)  # the Blender the digests come from: pack.json names it, and Cycles differs between releases
+REFERENCE = Path(__file__).with_name("renders_before")
+RECORDED_WITH = (5, 0)  # the Blender the references come from: pack.json names it, and Cycles differs between releases
 SPEC = f"""
 name = "unchanged"
 seed = 5
@@ -64,38 +63,48 @@ def render_dataset(folder: Path) -> Path:
     spec.write_text(SPEC)
     out = folder / "dataset"
     assert scene_cli([str(spec), "--out", str(out)]) == 0
+    info_path = out / "render_info.json"
+    info = json.loads(info_path.read_text())
+    info["spec"] = Path(info["spec"]).name
+    info_path.write_text(json.dumps(info, sort_keys=True))
     return out
 
 
-def digests(root: Path) -> dict[str, str]:
-    """sha256 of every file under root by relative path (render_info.json's spec path made relative)."""
-    result = {}
-    for path in sorted(p for p in root.rglob("*") if p.is_file()):
-        data = path.read_bytes()
-        if path.name == "render_info.json":
-            info = json.loads(data)
-            info["spec"] = Path(info["spec"]).name
-            data = json.dumps(info, sort_keys=True).encode()
-        result[path.relative_to(root).as_posix()] = hashlib.sha256(data).hexdigest()
-    return result
+RENDERERS = {"pack": lambda folder: render_pack(folder / "pack"), "dataset": render_dataset}
 
 
-def render_both(folder: Path) -> dict[str, dict[str, str]]:
-    return {"pack": digests(render_pack(folder / "pack")), "dataset": digests(render_dataset(folder))}
+@pytest.fixture
+def recorded_blender():
+    if tuple(bpy.app.version[:2]) != RECORDED_WITH:
+        pytest.skip(f"references were rendered with Blender {RECORDED_WITH}, this is {bpy.app.version_string}")
 
 
 @pytest.mark.parametrize("kind", ["pack", "dataset"])
-def test_renders_match_the_code_before_the_restructuring(kind, tmp_path):
-    if tuple(bpy.app.version[:2]) != RECORDED_WITH:
-        pytest.skip(f"digests were recorded with Blender {RECORDED_WITH}, this is {bpy.app.version_string}")
-    expected = json.loads(DIGESTS.read_text())[kind]
-    got = digests(render_pack(tmp_path / "pack")) if kind == "pack" else digests(render_dataset(tmp_path))
-    assert sorted(got) == sorted(expected)
-    assert [name for name in expected if got[name] != expected[name]] == []
+def test_renders_match_the_reference(kind, tmp_path, recorded_blender):
+    assert compare_trees(REFERENCE / kind, RENDERERS[kind](tmp_path)) == []
+
+
+def test_a_camera_one_pixel_off_is_caught(tmp_path, monkeypatch, recorded_blender):
+    """The comparison can fail: shifting the principal point by one pixel changes RGB, masks and depth."""
+    set_intrinsics = camera_maths.set_camera_intrinsics
+
+    def shifted(cam_obj, scene, K, width, height):
+        K = K.copy()
+        K[0, 2] += 1.0
+        set_intrinsics(cam_obj, scene, K, width, height)
+
+    monkeypatch.setattr(camera_maths, "set_camera_intrinsics", shifted)
+    problems = compare_trees(REFERENCE / "dataset", render_dataset(tmp_path))
+    changed = {line.split(":")[0] for line in problems}
+    assert {"test/000001/rgb/000000.png", "test/000001/depth/000000.png",
+            "test/000001/mask_visib/000000_000000.png"} <= changed, problems
 
 
 if __name__ == "__main__":
     import tempfile
 
     with tempfile.TemporaryDirectory() as folder:
-        DIGESTS.write_text(json.dumps(render_both(Path(folder)), indent=1, sort_keys=True) + "\n")
+        for kind, render in RENDERERS.items():
+            out = render(Path(folder))
+            shutil.rmtree(REFERENCE / kind, ignore_errors=True)
+            shutil.copytree(out, REFERENCE / kind)
