@@ -4,8 +4,8 @@ The driver hands out image jobs, receives each image's result (its BOP entries a
 overlay PNG) as it is done, passes it on (infer-bop checkpoints and stages it, as for a serial run) and feeds
 the one progress bar. Actors write no files. An actor whose process dies is restarted by Ray and its
 unfinished calls are retried there; results are keyed by image, so a retried image replaces its own
-checkpoint and is never counted twice; the driver says so in one line (an actor built again by Ray tells it
-so with its results). Ray's own messages to the driver (the raylet's notes on dead workers and retried tasks)
+checkpoint and is never counted twice; at the end the driver asks each actor whether Ray restarted it and
+says so in one line. Ray's own messages to the driver (the raylet's notes on dead workers and retried tasks)
 are not printed: the program's stderr is its bar and its own lines. Ray is imported lazily: without the
 `distributed` extra only `--ray` fails, with a one-line error.
 """
@@ -33,8 +33,6 @@ ACTOR_RESTARTS = 3
 QUIET_DRIVER = {"RAY_DEDUP_LOGS": "1", "RAY_DEDUP_LOGS_SKIP_REGEX": "."}
 """Environment that makes Ray's log deduplicator drop every line the raylet sends the driver (Ray reads it when
 it is imported; a variable already set is kept)."""
-RESTARTED = "cnos infer-bop: a Ray worker died; Ray restarted it and retried its unfinished images"
-"""The line said once for each actor Ray restarts."""
 MakeJobs = Callable[..., list[ImageJob]]
 """make_jobs(segmenter, images=[(scene_id, im_id), ...]) -> the images' ImageJobs (with depth if it uses it)."""
 
@@ -109,23 +107,32 @@ def pool_size(resources: dict, workers: int | None, gpus_per_worker: float) -> i
 class SegmenterWorker:
     """One Ray actor: builds its segmenter on its first image (so that a bad bank or weights file comes back as
     that error, not as a dead actor), then segments the images it is given, as jobs made by `make_jobs`, with
-    their overlays if `overlay` is given. Each result comes with the actor's process id and whether Ray has
-    restarted this actor (after its process died)."""
+    their overlays if `overlay` is given."""
 
     def __init__(self, make_segmenter: Callable[[], object], make_jobs: MakeJobs, pass_image_ids: bool,
                  overlay: OverlayConfig | None):
-        import ray
-
         self.make_segmenter, self.make_jobs, self.segmenter = make_segmenter, make_jobs, None
         self.pass_image_ids, self.overlay = pass_image_ids, overlay
-        self.process = (os.getpid(), bool(ray.get_runtime_context().was_current_actor_reconstructed))
 
-    def segment(self, image: tuple[int, int]) -> tuple[tuple[int, bool], ImageResult]:
+    def segment(self, image: tuple[int, int]) -> ImageResult:
         if self.segmenter is None:
             fix_mmap_threshold()  # as the `cnos` entry point does
             self.segmenter = self.make_segmenter()
         (job,) = self.make_jobs(self.segmenter, images=[image])
-        return self.process, segment_job(self.segmenter, job, self.pass_image_ids, self.overlay)
+        return segment_job(self.segmenter, job, self.pass_image_ids, self.overlay)
+
+    def restarted(self) -> bool:
+        """Whether Ray has restarted this actor (its process died)."""
+        import ray
+
+        return bool(ray.get_runtime_context().was_current_actor_reconstructed)
+
+
+def restart_line(restarted: int) -> str:
+    """The line that says `restarted` (>= 1) actors died and were restarted by Ray."""
+    if restarted == 1:
+        return "cnos infer-bop: a Ray worker died; Ray restarted it and retried its unfinished images"
+    return f"cnos infer-bop: {restarted} Ray workers died; Ray restarted them and retried their unfinished images"
 
 
 def segment_images_ray(make_segmenter: Callable[[], object], make_jobs: MakeJobs, images: list[tuple[int, int]],
@@ -146,22 +153,22 @@ def segment_images_ray(make_segmenter: Callable[[], object], make_jobs: MakeJobs
         actor_class = ray.remote(SegmenterWorker).options(
             num_cpus=1, num_gpus=gpus_per_worker, max_restarts=ACTOR_RESTARTS, max_task_retries=ACTOR_RESTARTS)
         actors = [actor_class.remote(make_segmenter, make_jobs, pass_image_ids, overlay) for _ in range(count)]
-        pool, in_flight, restarted = ray.util.ActorPool(actors), [], set()
+        pool, in_flight = ray.util.ActorPool(actors), []
 
         def submit(actor, image):
             in_flight.append(actor.segment.remote(image))
             return in_flight[-1]
 
         try:
-            for (pid, was_restarted), result in pool.map_unordered(submit, images):
-                if was_restarted and pid not in restarted:
-                    restarted.add(pid)
-                    tqdm.write(RESTARTED)
+            for result in pool.map_unordered(submit, images):
                 if verbose:
                     tqdm.write(timing_line(result.timing))
                 on_result(result)
                 bar.update(1)
                 _, in_flight[:] = ray.wait(in_flight, num_returns=len(in_flight), timeout=0, fetch_local=False)
+            restarted = sum(ray.get([actor.restarted.remote() for actor in actors]))
+            if restarted:
+                tqdm.write(restart_line(restarted))
         except ray.exceptions.RayTaskError as error:
             raise error.cause from None
         except ray.exceptions.RayActorError as error:

@@ -190,6 +190,8 @@ def test_every_kind_of_corrupt_checkpoint_is_named(tmp_path, damage, reason):
     with pytest.raises(CnosError, match=re.escape(reason)) as refused:
         Checkpoints(tmp_path / RESULTS, settings, resume=True).done([(0, 0), (0, 1)])
     assert str(refused.value).startswith(str(part if damage != "settings" else checkpoints.folder / "settings.json"))
+    assert str(refused.value).endswith("run without --resume to start again" if damage == "settings" else
+                                       "rerun with --resume --redo-corrupt to do so for every corrupt checkpoint")
     if damage != "settings":
         resumed = Checkpoints(tmp_path / RESULTS, settings, resume=True)
         assert resumed.done([(0, 0), (0, 1)], redo_corrupt=True) == ({(0, 0)}, [part]) and not part.exists()
