@@ -6,7 +6,7 @@ the one progress bar. Actors write no files. An actor whose process dies is rest
 unfinished calls are retried there; results are keyed by image, so a retried image replaces its own
 checkpoint and is never counted twice; at the end the driver asks each actor whether Ray restarted it and
 says so in one line. Ray's own messages to the driver (the raylet's notes on dead workers and retried tasks)
-are not printed: the program's stderr is its bar and its own lines. Ray is imported lazily: without the
+are not printed: the program's output is its own lines and its bar. Ray is imported lazily: without the
 `distributed` extra only `--ray` fails, with a one-line error.
 """
 
@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import socket
+import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
@@ -168,7 +169,7 @@ def segment_images_ray(make_segmenter: Callable[[], object], make_jobs: MakeJobs
                 _, in_flight[:] = ray.wait(in_flight, num_returns=len(in_flight), timeout=0, fetch_local=False)
             restarted = sum(ray.get([actor.restarted.remote() for actor in actors]))
             if restarted:
-                tqdm.write(restart_line(restarted))
+                tqdm.write(restart_line(restarted), file=sys.stderr)
         except ray.exceptions.RayTaskError as error:
             raise error.cause from None
         except ray.exceptions.RayActorError as error:
