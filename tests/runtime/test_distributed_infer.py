@@ -420,9 +420,10 @@ def test_cli_a_killed_worker_is_one_line_of_stderr_and_the_results_equal_the_ser
         reader.join()
     assert killed is not None and killed < IMAGES, "no worker was killed mid-run"
     assert process.returncode == 0, output["err"]
+    # Ray prints its notes on the dead worker and the retried task to the driver's stdout: none may show.
+    assert output["out"].splitlines() == [f"{tmp_path / RESULTS}: {len(serial)} detections in {IMAGES} target images"]
     lines = [line for line in re.split(r"[\r\n]", output["err"]) if line.strip() and not line.startswith("infer ")]
     assert lines == ["cnos infer-bop: a Ray worker died; Ray restarted it and retried its unfinished images"]
-    assert output["out"].splitlines() == [f"{tmp_path / RESULTS}: {len(serial)} detections in {IMAGES} target images"]
     assert_same_results(load_results(tmp_path), serial)
 
 
