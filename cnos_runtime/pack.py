@@ -7,16 +7,14 @@ copy in blender_addon/core/pack_layout.py and tests/runtime/test_pack_contract.p
 every listed object folder and view file exists (the error names the first missing path). Images are read
 lazily, when a view's `rgb()`/`mask()` or an object's `load_rgbs()`/`load_masks()` is called.
 
-`pack_writer` is the one runtime writer: a temporary sibling folder that replaces the pack only when complete.
+`pack_writer` is the one runtime writer: a temporary sibling folder that replaces the pack only when complete,
+under the pack-commit protocol (lock, journal, recovery) of pack_commit.py.
 """
 
 from __future__ import annotations
 
 import contextlib
 import hashlib
-import os
-import shutil
-import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
@@ -24,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from .atomic import default_mode
+from . import pack_commit
 from .bop_io import load_json, load_scene_camera, load_scene_gt, read_mask, save_json_atomic
 from .errors import CnosError
 from .images import load_rgb
@@ -102,33 +100,37 @@ def sha256_file(path: Path) -> str:
     return digest.hexdigest()
 
 
+def check_output(out: str | Path) -> None:
+    """CnosError naming `out` when writing a pack there would damage something: a path inside an existing pack,
+    an existing file, or an existing non-empty folder that is not a pack. Checked before the pack's lock is
+    taken (so a refusal leaves no lock file behind) and again while it is held."""
+    out = Path(out)
+    for parent in out.absolute().resolve().parents:
+        if (parent / MANIFEST_NAME).is_file():
+            raise CnosError(f"{out}: is inside the template pack {parent}; choose a folder outside it")
+    if out.exists() and not out.is_dir():
+        raise CnosError(f"{out}: exists and is not a folder")
+    if out.is_dir() and not (out / MANIFEST_NAME).is_file() and any(out.iterdir()):
+        raise CnosError(f"{out}: exists, is not empty and is not a template pack (no {MANIFEST_NAME})")
+
+
 @contextlib.contextmanager
 def pack_writer(out: str | Path) -> Iterator[Path]:
-    """Yield an empty temporary sibling folder to write a pack into. On success it replaces `out` (an existing
-    pack is removed only after the swap); on any exception (Ctrl-C included) it is deleted and `out` is untouched.
-    Write pack.json last (`write_manifest`), so that no reader accepts an unfinished pack."""
+    """Yield an empty temporary sibling folder to write a pack into, holding the pack's lock (waiting, with a
+    line on stderr, while another run holds it). On success the folder replaces `out` through the commit of
+    pack_commit.py; on any exception (Ctrl-C included) it is deleted and `out` is untouched. Write pack.json
+    last (`write_manifest`), so that no reader accepts an unfinished pack."""
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    temp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    os.chmod(temp, default_mode(directory=True))
-    try:
-        yield temp
-        _replace_folder(temp, out)
-    except BaseException:
-        shutil.rmtree(temp, ignore_errors=True)
-        raise
-
-
-def _replace_folder(temp: Path, out: Path) -> None:
-    """Rename `temp` to `out`, swapping out an existing `out` only once the new one is complete."""
-    if out.exists():
-        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
-        old.rmdir()
-        os.replace(out, old)
-        os.replace(temp, out)
-        shutil.rmtree(old)
-    else:
-        os.replace(temp, out)
+    check_output(out)
+    with pack_commit.PackLock(out):
+        check_output(out)
+        temp = pack_commit.start_empty(out)
+        try:
+            yield temp
+            pack_commit.commit(temp, out)
+        except BaseException:
+            pack_commit.discard(temp)
+            raise
 
 
 def write_object_files(folder: Path, cameras: dict, scene_gt: dict, scene_gt_info: dict | None = None) -> None:

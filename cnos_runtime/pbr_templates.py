@@ -4,7 +4,8 @@ For each object and each icosphere viewpoint direction, the fully visible instan
 viewing direction (object centre -> camera, in the model frame) is nearest is chosen. Its `mask_visib` region
 on black, cropped square around the mask and resized, becomes the template; K is adjusted to the crop so
 the model still projects onto the mask with the instance's pose. The pack follows docs/template-pack.md with
-`viewpoints.source = "train_pbr"` and is written through `pack.pack_writer` (a temporary sibling renamed into place).
+`viewpoints.source = "train_pbr"` and is written through `pack.pack_writer` (a temporary sibling committed
+under the pack's lock).
 """
 
 from __future__ import annotations
@@ -217,8 +218,9 @@ def write_pbr_pack(dataset_root: str | Path, out: str | Path, split: str = "trai
                    config: PbrTemplateConfig = PbrTemplateConfig(), obj_ids: list[int] | None = None,
                    progress: bool = True) -> Path:
     """Choose and crop train_pbr views for every object (or `obj_ids`) and write the pack at `out` atomically."""
-    layout = bop_io.DatasetLayout(dataset_root, split)
     out = Path(out)
+    pack.check_output(out)
+    layout = bop_io.DatasetLayout(dataset_root, split)
     subdivisions = subdivisions_for_views(config.views)
     directions = icosphere_directions(subdivisions)
     models_info = bop_io.load_models_info(layout.models_info_path)

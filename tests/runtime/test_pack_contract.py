@@ -1,19 +1,27 @@
-"""The add-on and the runtime agree on the pack layout and version rule (docs/template-pack.md), without bpy.
+"""The add-on and the runtime agree on the pack layout, the version rule and the pack-commit protocol
+(docs/template-pack.md), without bpy.
 
 The add-on's names live in blender_addon/core/pack_layout.py and its boxes in core/bop_format.py, both plain
-Python; they are loaded from their files, so neither bpy nor the add-on's package is imported.
+Python loaded from their files; its commit protocol, core/swap.py, is plain Python too (filelock), imported
+without bpy.
 """
 
 import ast
 import importlib.util
+import json
+import re
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from cnos_runtime import pack
+from blender_addon.core import swap
+from cnos_runtime import pack, pack_commit
 
-CORE = Path(__file__).resolve().parents[2] / "blender_addon" / "core"
+REPO = Path(__file__).resolve().parents[2]
+CORE = REPO / "blender_addon" / "core"
 
 
 def load_addon_module(name: str):
@@ -103,3 +111,137 @@ def test_boxes_follow_calc_2d_bbox():
     one = np.zeros((3, 3), bool)
     one[1, 2] = True
     assert pack.mask_box(one) == [2, 1, 0, 0]
+
+
+# The pack-commit protocol (docs/template-pack.md, "Writing"): the add-on's core/swap.py and the runtime's
+# pack_commit.py are two implementations; both take the same lock, write the same journal and recover each
+# other's interrupted commits.
+
+def sides():
+    return {"addon": (swap, swap.OutputLock), "runtime": (pack_commit, pack_commit.PackLock)}
+
+
+def test_both_sides_name_the_lock_and_journal_alike(tmp_path):
+    (addon, _), (runtime, _) = sides().values()
+    out = tmp_path / "pack"
+    assert addon.lock_path(out) == runtime.lock_path(out) == tmp_path / ".pack.lock"
+    assert addon.journal_path(out) == runtime.journal_path(out) == tmp_path / ".pack.journal"
+
+
+@pytest.mark.parametrize("holder", ["addon", "runtime"])
+def test_each_sides_lock_excludes_the_other(tmp_path, holder):
+    locks = {side: lock for side, (_, lock) in sides().items()}
+    other = locks["runtime" if holder == "addon" else "addon"](tmp_path / "pack")
+    with locks[holder](tmp_path / "pack"):
+        assert not other.acquire(wait=False)
+    assert other.acquire(wait=False)
+    other.release()
+
+
+CRASHING_COMMIT = """
+import os, shutil, sys
+from pathlib import Path
+
+side, out, point = sys.argv[1], Path(sys.argv[2]), sys.argv[3]
+if side == "addon":
+    from blender_addon.core import swap as protocol
+    lock = protocol.OutputLock(out)
+else:
+    from cnos_runtime import pack_commit as protocol
+    lock = protocol.PackLock(out)
+calls = {"rename": 0}
+real_rename, real_replace, real_rmtree, real_unlink = os.rename, os.replace, shutil.rmtree, Path.unlink
+
+
+def rename(source, target):
+    calls["rename"] += 1
+    if point == f"rename-{calls['rename']}":
+        os._exit(9)
+    real_rename(source, target)
+
+
+def replace(source, target):
+    if point == "journal" and str(target).endswith(".journal"):
+        os._exit(9)
+    real_replace(source, target)
+
+
+def rmtree(path, *args, **kwargs):
+    if point == "removal":  # half of the old copy is gone when the process dies
+        os.unlink(next(p for p in Path(path).rglob("*") if p.is_file()))
+        os._exit(9)
+    real_rmtree(path, *args, **kwargs)
+
+
+def unlink(path, *args, **kwargs):
+    if point == "journal-removal" and path.name.endswith(".journal"):
+        os._exit(9)
+    real_unlink(path, *args, **kwargs)
+
+
+os.rename, os.replace, shutil.rmtree, Path.unlink = rename, replace, rmtree, unlink
+lock.acquire()
+tmp = protocol.start_empty(out)
+(tmp / "version.txt").write_text("new")
+(tmp / "templates").mkdir()
+(tmp / "templates" / "view.png").write_text("new view")
+if point == "writing":  # killed before the commit starts
+    os._exit(9)
+protocol.commit(tmp, out)
+"""
+
+# crash point -> what the folder holds afterwards: the commit is decided once its journal is written
+CRASH_POINTS = {"writing": "old", "journal": "old", "rename-1": "new", "rename-2": "new", "removal": "new",
+                "journal-removal": "new", "none": "new"}
+
+
+def folder_state(folder: Path) -> dict[str, str]:
+    """Every entry of folder but the lock file: folders -> the content of their version.txt."""
+    return {p.name: (p / "version.txt").read_text() if (p / "version.txt").is_file() else "?"
+            for p in folder.iterdir() if p.name != ".pack.lock"}
+
+
+def crash_commit(side: str, pack_dir: Path, point: str) -> None:
+    crashed = subprocess.run([sys.executable, "-c", CRASHING_COMMIT, side, str(pack_dir), point], cwd=REPO,
+                             capture_output=True, text=True, timeout=120)
+    assert crashed.returncode == (0 if point == "none" else 9), crashed.stderr
+
+
+@pytest.mark.parametrize("point", CRASH_POINTS)
+@pytest.mark.parametrize("writer,recoverer", [("addon", "addon"), ("runtime", "runtime"), ("addon", "runtime"),
+                                              ("runtime", "addon")])
+def test_a_crash_at_any_commit_step_is_recovered_by_either_side(tmp_path, writer, recoverer, point):
+    pack_dir = tmp_path / "pack"
+    (pack_dir / "templates").mkdir(parents=True)
+    (pack_dir / "version.txt").write_text("old")
+    (pack_dir / "templates" / "view.png").write_text("old view")
+    crash_commit(writer, pack_dir, point)
+    _, lock = sides()[recoverer]
+    with lock(pack_dir):  # the next run's recovery
+        pass
+    assert folder_state(tmp_path) == {"pack": CRASH_POINTS[point]}
+    assert (pack_dir / "templates" / "view.png").read_text() == f"{CRASH_POINTS[point]} view"
+
+
+@pytest.mark.parametrize("side", ["addon", "runtime"])
+def test_the_journal_format_is_one(tmp_path, side):
+    """Killed between the journal and the first rename: the journal names the new and the old sibling only."""
+    pack_dir = tmp_path / "pack"
+    pack_dir.mkdir()
+    crash_commit(side, pack_dir, "rename-1")
+    state = json.loads((tmp_path / ".pack.journal").read_text())
+    assert sorted(state) == ["new", "old"]
+    assert re.fullmatch(r"\.pack\.partial-\d+-[0-9a-f]{8}", state["new"]) and (tmp_path / state["new"]).is_dir()
+    assert re.fullmatch(r"\.pack\.previous-[0-9a-f]{8}", state["old"]) and not (tmp_path / state["old"]).exists()
+
+
+@pytest.mark.parametrize("side", ["addon", "runtime"])
+def test_a_journal_naming_other_folders_is_refused_by_both_sides(tmp_path, side):
+    victim = tmp_path / "victim"
+    victim.mkdir()
+    (victim / "version.txt").write_text("keep")
+    (tmp_path / ".pack.journal").write_text(json.dumps({"new": "../victim", "old": "victim"}))
+    _, lock = sides()[side]
+    with pytest.raises(Exception, match=r"\.pack\.journal: unreadable commit journal \(it names '\.\./victim'"):
+        lock(tmp_path / "pack").acquire()
+    assert (victim / "version.txt").read_text() == "keep"

@@ -2,7 +2,13 @@
 
 import argparse
 import json
+import os
 import shutil
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -15,6 +21,7 @@ from cnos_runtime.commands import pbr_templates as command
 from cnos_runtime.errors import CnosError
 from cnos_runtime.icosphere import icosphere_directions
 from cnos_runtime.pack import load_pack
+from cnos_runtime.pack_commit import PackLock
 from cnos_runtime.pbr_templates import PbrTemplateConfig, write_pbr_pack
 
 
@@ -25,6 +32,7 @@ def dataset(tmp_path_factory):
 
 
 CONFIG = PbrTemplateConfig(views=12, resolution=64)
+REPO = Path(__file__).resolve().parents[2]
 
 
 def test_pack_is_valid_and_picks_the_nearest_fully_visible_instance(dataset, tmp_path):
@@ -103,7 +111,66 @@ def test_rewrite_replaces_the_pack_atomically_and_errors_leave_it(dataset, tmp_p
     with pytest.raises(CnosError, match="000030.png"):
         write_pbr_pack(broken, out, config=CONFIG, progress=False)
     assert load_pack(out).obj_ids == [2]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["broken", "pack"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".pack.lock", "broken", "pack"]
+
+
+def test_a_second_run_arriving_between_the_renames_of_the_first_waits(dataset, tmp_path, monkeypatch):
+    """Two writes into one pack, the second starting while the first has moved the old pack aside: the
+    second waits for the first's lock, both succeed, the later one's pack stays and nothing is left over
+    (without the lock the first failed with Errno 39 and left a copy of the old pack behind)."""
+    root, _ = dataset
+    out = write_pbr_pack(root, tmp_path / "pack", config=CONFIG, obj_ids=[1], progress=False)
+    second, errors = [], []
+
+    def run_second():
+        try:
+            write_pbr_pack(root, out, config=CONFIG, obj_ids=[2], progress=False)
+        except BaseException as error:  # reported by the assertion below
+            errors.append(error)
+
+    real_rename, real_replace = os.rename, os.replace
+
+    def between_renames(rename):
+        def moved(source, target):
+            rename(source, target)
+            if Path(source) == out and not second:  # the old pack is aside, the new one not yet in place
+                second.append(threading.Thread(target=run_second))
+                second[0].start()
+                second[0].join(timeout=3)
+        return moved
+
+    monkeypatch.setattr(os, "rename", between_renames(real_rename))
+    monkeypatch.setattr(os, "replace", between_renames(real_replace))
+    write_pbr_pack(root, out, config=CONFIG, obj_ids=[1, 2], progress=False)
+    assert second[0].is_alive()  # still waiting for the first run's lock
+    second[0].join(timeout=60)
+    assert errors == []
+    assert load_pack(out).obj_ids == [2]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".pack.lock", "pack"]
+
+
+def test_runs_wait_for_the_packs_lock(dataset, tmp_path):
+    """Two `cnos pbr-templates` into one pack while another run holds its lock: both say that they wait,
+    write nothing meanwhile, and both finish once it is released."""
+    root, _ = dataset
+    out = tmp_path / "pack"
+    command = [sys.executable, "-m", "cnos_runtime.cli", "pbr-templates", str(root), "--out", str(out),
+               "--views", "12", "--resolution", "32"]
+    logs = [tmp_path / f"run{obj_id}.err" for obj_id in (1, 2)]
+    with PackLock(out):
+        runs = [subprocess.Popen(command + ["--objects", str(obj_id)], cwd=REPO, stdout=subprocess.DEVNULL,
+                                 stderr=log.open("w")) for obj_id, log in zip((1, 2), logs, strict=True)]
+        deadline = time.time() + 120
+        while time.time() < deadline and not all("waiting for another run" in log.read_text() for log in logs):
+            assert all(run.poll() is None for run in runs), [log.read_text() for log in logs]
+            time.sleep(0.1)
+        assert all(f"waiting for another run writing {out} to finish" in log.read_text() for log in logs)
+        time.sleep(1)
+        assert all(run.poll() is None for run in runs) and not out.exists()
+        assert list(tmp_path.glob(".pack.partial-*")) == []
+    assert [run.wait(timeout=120) for run in runs] == [0, 0], [log.read_text() for log in logs]
+    assert load_pack(out).obj_ids in ([1], [2])
+    assert sorted(p.name for p in tmp_path.iterdir() if p.suffix != ".err") == [".pack.lock", "pack"]
 
 
 def test_command_line(dataset, tmp_path, capsys):
