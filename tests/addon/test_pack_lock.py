@@ -1,12 +1,15 @@
 """Output folders under an OS lock and a commit journal: concurrent runs keep every object, crashes at any
 step of a commit are recovered without ever bringing an old folder back."""
 
+import importlib.util
 import json
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import trimesh
 
@@ -16,6 +19,7 @@ from blender_addon.core.errors import InputError
 from blender_addon.core.onboard import onboard_steps
 from blender_addon.scenes.render import render_scene_steps
 from blender_addon.scenes.spec import load_scene_spec
+from cnos_runtime import pack_commit
 
 REPO = Path(__file__).resolve().parents[2]
 ASSETS = REPO / "scenes" / "assets"
@@ -45,6 +49,50 @@ def test_two_onboard_runs_at_once_keep_both_objects(tmp_path):
     waited = [err for _, err in outputs if "waiting for another run writing" in err]
     assert len(waited) == 1, [err for _, err in outputs]
     assert sorted(p.name for p in tmp_path.iterdir()) == [".pack.lock", "box.stl", "pack", "slab.stl"]
+
+
+def train_pbr_dataset(folder: Path) -> Path:
+    """The runtime tests' synthetic train_pbr split (tests/runtime/synthetic_bop.py), loaded from its file."""
+    spec = importlib.util.spec_from_file_location("synthetic_bop", REPO / "tests" / "runtime" / "synthetic_bop.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    module.write_train_pbr(folder, np.random.default_rng(0))
+    return folder
+
+
+def test_pbr_templates_arriving_while_onboarding_renders_waits_for_it(tmp_path):
+    """`cnos pbr-templates` into the pack that `cnos-onboard` is rendering: it waits for the onboarding's
+    commit, then writes its pack (before the shared lock, the onboarding's commit deleted the pack that
+    pbr-templates had reported as written); onboarding arriving second waits too, then refuses the train_pbr
+    pack's settings, leaving it as it was."""
+    dataset = train_pbr_dataset(tmp_path / "synth")
+    box = tmp_path / "box.stl"
+    trimesh.creation.box((0.05, 0.03, 0.02)).export(box)
+    pack = tmp_path / "pack"
+    onboard = [sys.executable, "-m", "blender_addon.cli", str(box), "--out", str(pack), "--obj-ids", "2",
+               "--views", "42", "--samples", "1", "--resolution", "32", "--no-depth"]
+    pbr = [sys.executable, "-m", "cnos_runtime.cli", "pbr-templates", str(dataset), "--out", str(pack),
+           "--views", "12", "--resolution", "32", "--objects", "1"]
+    onboarding = subprocess.Popen(onboard, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and onboarding.poll() is None and not list(tmp_path.glob(".pack.partial-*")):
+        time.sleep(0.05)
+    templates = subprocess.run(pbr, cwd=REPO, capture_output=True, text=True, timeout=600)
+    _, onboard_err = onboarding.communicate(timeout=600)
+    assert (onboarding.returncode, templates.returncode) == (0, 0), (onboard_err, templates.stderr)
+    assert f"waiting for another run writing {pack} to finish" in templates.stderr
+    assert json.loads((pack / "pack.json").read_text())["viewpoints"]["source"] == "train_pbr"
+    assert [entry["obj_id"] for entry in json.loads((pack / "pack.json").read_text())["objects"]] == [1]
+    before = {p.relative_to(pack): p.read_bytes() for p in pack.rglob("*") if p.is_file()}
+    with pack_commit.PackLock(pack):  # a pbr-templates run holds the pack: the onboarding waits, then refuses
+        onboarding = subprocess.Popen(onboard, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        time.sleep(5)
+        assert onboarding.poll() is None
+    _, onboard_err = onboarding.communicate(timeout=600)
+    assert onboarding.returncode == 2 and "waiting for another run writing" in onboard_err
+    assert onboard_err.strip().splitlines()[-1].startswith(f"cnos-onboard: error: {pack}: the pack was made with")
+    assert {p.relative_to(pack): p.read_bytes() for p in pack.rglob("*") if p.is_file()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".pack.lock", "box.stl", "pack", "synth"]
 
 
 def test_onboarding_and_scene_rendering_wait_for_the_lock(tmp_path):
