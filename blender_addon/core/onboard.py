@@ -162,6 +162,7 @@ def check_inputs(models: list, out_dir: Path, obj_ids=None) -> list[int] | None:
         if not isinstance(model, bpy.types.Object):
             check_model_file(model)
     swap.check_writable(out_dir)
+    pack.check_output(out_dir)  # again once the lock is held (plan_onboarding); here so a refusal leaves no lock
     return obj_ids
 
 

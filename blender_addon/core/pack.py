@@ -44,8 +44,9 @@ def read_manifest(pack: Path) -> dict:
 
 def check_output(out_dir: Path) -> dict | None:
     """The existing pack's manifest, None for a new pack; InputError when writing there would damage something:
-    a path inside an existing pack, or an existing non-empty folder that is not a pack. Call it holding
-    swap.OutputLock(out_dir), so that the pack cannot change before the commit."""
+    a path inside an existing pack, an existing file, or an existing non-empty folder that is not a pack.
+    Called before taking swap.OutputLock(out_dir) (a refusal leaves no lock file) and again holding it, so
+    that the pack cannot change before the commit."""
     for parent in out_dir.resolve().parents:
         if (parent / MANIFEST).is_file():
             raise InputError(f"{out_dir}: is inside the template pack {parent}; choose a folder outside it")

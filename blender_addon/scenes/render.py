@@ -152,6 +152,7 @@ def render_scene_steps(spec: SceneSpec, out_dir) -> Generator[Progress, None, Pa
     """
     out_dir = Path(out_dir).resolve()
     swap.check_writable(out_dir)
+    check_dataset_output(out_dir)  # again once the lock is held; here so that a refusal leaves no lock file
     total = spec.render.images
     lock = swap.OutputLock(out_dir)
     yield from swap.acquire_steps(lock, total)

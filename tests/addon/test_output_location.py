@@ -56,3 +56,23 @@ def test_an_out_in_a_read_only_folder_is_refused_first(command, model, read_only
     assert run(command, model, out) == 2
     assert error_line(capsys).endswith(f"{out}: cannot be written, {read_only} is not writable "
                                        "(Read-only file system)")
+
+
+@pytest.mark.parametrize("command", ["cnos-onboard", "cnos-render-scene"])
+def test_a_plain_file_as_out_is_refused_before_the_lock(command, model, tmp_path, capsys):
+    out = tmp_path / "afile"
+    out.write_text("a file")
+    assert run(command, model, out) == 2
+    assert error_line(capsys).endswith(f"{out}: exists and is not a folder")
+    assert out.read_text() == "a file"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "box.stl"]  # no .afile.lock
+
+
+def test_an_out_inside_a_pack_is_refused_before_the_lock(model, tmp_path, capsys):
+    pack = tmp_path / "pack"
+    (pack / "templates").mkdir(parents=True)
+    (pack / "pack.json").write_text('{"format": "cnos-template-pack", "version": 2, "objects": []}')
+    assert run("cnos-onboard", model, pack / "templates") == 2
+    assert error_line(capsys).endswith(f"{pack / 'templates'}: is inside the template pack {pack}; "
+                                       "choose a folder outside it")
+    assert sorted(p.relative_to(pack).as_posix() for p in pack.rglob("*")) == ["pack.json", "templates"]

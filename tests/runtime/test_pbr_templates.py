@@ -17,6 +17,7 @@ from synthetic_bop import DEPTH_SCALE, K, box_corners, colour_of_image, project_
 
 from cnos_runtime import bop_io
 from cnos_runtime.atomic import default_mode
+from cnos_runtime.cli import main
 from cnos_runtime.commands import pbr_templates as command
 from cnos_runtime.errors import CnosError
 from cnos_runtime.icosphere import icosphere_directions
@@ -217,3 +218,21 @@ def test_icosphere_equals_bpy_primitive_ico_sphere_add(subdivisions):
     assert blender.shape == ours.shape
     # Blender stores float32 vertices: agreement to 1e-5, far below the 0.1+ spacing of even 642 vertices.
     assert nearest_distances(ours, blender).max() < 1e-4 and nearest_distances(blender, ours).max() < 1e-4
+
+
+def test_an_out_inside_a_pack_a_file_or_another_folder_is_refused_before_the_lock(dataset, tmp_path, capsys):
+    root, _ = dataset
+    pack = write_pbr_pack(root, tmp_path / "pack", config=CONFIG, obj_ids=[1], progress=False)
+    (tmp_path / "afile").write_text("a file")
+    (tmp_path / "photos").mkdir()
+    (tmp_path / "photos" / "holiday.jpg").write_bytes(b"jpeg")
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    refusals = {pack / "templates": f"{pack / 'templates'}: is inside the template pack {pack}",
+                tmp_path / "afile": f"{tmp_path / 'afile'}: cannot be written, it exists and is not a folder",
+                tmp_path / "photos": f"{tmp_path / 'photos'}: exists, is not empty and is not a template pack"}
+    for out, message in refusals.items():
+        assert main(["pbr-templates", str(root), "--out", str(out), "--views", "12", "--resolution", "32"]) == 1
+        (line,) = capsys.readouterr().err.strip().splitlines()
+        assert line.startswith(f"cnos pbr-templates: error: {message}"), line
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before  # no lock files either
+    assert load_pack(pack).obj_ids == [1]
