@@ -72,8 +72,8 @@ class TreeCpu:
 def child_onboard(args) -> dict:
     from blender_addon.core.config import OnboardConfig
     from blender_addon.core.onboard import onboard_steps
+    from blender_addon.core.onboard_ray import onboard_steps_ray
     from blender_addon.core.steps import run_steps
-    from blender_addon.distributed import onboard_steps_ray
     from blender_addon.terminal import quiet_stdout
 
     models = [ASSETS / name for name in MODELS]

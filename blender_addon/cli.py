@@ -9,6 +9,7 @@ if not __package__:  # run by `blender -b -P blender_addon/cli.py`: make the pac
     __package__ = "blender_addon"
 
 from .core.config import DEVICES, LIGHTINGS, UNITS, VIEW_COUNTS, OnboardConfig
+from .core.disk import os_error
 from .core.errors import InputError
 from .core.interrupts import sigint_recorded
 from .terminal import command_line_args, run_with_progress_bar
@@ -51,7 +52,7 @@ def run(args) -> tuple[Path, list]:
         from .core.onboard import onboard_steps
 
         return run_with_progress_bar(onboard_steps(args.models, args.out, config, args.obj_ids), PROG, "view"), []
-    from .distributed import onboard_steps_ray
+    from .core.onboard_ray import onboard_steps_ray
 
     steps = onboard_steps_ray(args.models, args.out, config, args.obj_ids, address=args.ray, workers=args.workers,
                               keep_going=args.keep_going)
@@ -66,6 +67,9 @@ def main(argv=None) -> int:
             pack, failures = run(args)
     except (InputError, ValueError) as error:
         print(f"{PROG}: error: {error}", file=sys.stderr)
+        return 2
+    except OSError as error:  # a full disk, say: the previous pack is untouched
+        print(f"{PROG}: error: {os_error(error)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted, previous pack left unchanged", file=sys.stderr)

@@ -1,5 +1,6 @@
 """Packaging: one version (pyproject.toml's) everywhere, and a runtime that imports without Blender."""
 
+import ast
 import subprocess
 import sys
 import tomllib
@@ -36,3 +37,32 @@ def test_every_runtime_module_imports_without_bpy():
                           text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert int(done.stdout.split()[-1]) >= 30  # every module was walked, not an empty package
+
+
+def imported_modules(path: Path, package: str) -> set[str]:
+    """The absolute names of the modules that a module of `package` (dotted) imports, lazy imports included."""
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names |= {alias.name for alias in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            base = package.split(".")[:len(package.split(".")) - node.level + 1] if node.level else []
+            module = ".".join(base + ([node.module] if node.module else []))
+            names |= {module} | {f"{module}.{alias.name}" for alias in node.names}
+    return names
+
+
+def test_no_addon_module_outside_scenes_imports_scenes():
+    """The extension zip leaves scenes/ out, so the add-on's root and core/ must not import it."""
+    addon = REPO / "blender_addon"
+    arrows = []
+    for path in addon.rglob("*.py"):
+        relative = path.relative_to(REPO).with_suffix("")
+        if relative.parts[1] in ("scenes", "wheels"):
+            continue
+        package = ".".join(relative.parts[:-1])  # a module's package, or an __init__'s own
+        arrows += [(str(relative), name) for name in imported_modules(path, package)
+                   if name == "blender_addon.scenes" or name.startswith("blender_addon.scenes.")]
+    assert arrows == []
+    # the check sees relative imports: scenes/cli.py does import core
+    assert "blender_addon.core.errors" in imported_modules(addon / "scenes" / "cli.py", "blender_addon.scenes")

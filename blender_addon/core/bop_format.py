@@ -1,10 +1,11 @@
 """BOP-format writers shared by template packs and rendered test scenes (JSON entries, models_info, PLY in mm)."""
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
+
+from .disk import write_atomic
 
 
 def write_json_atomic(path, obj, bop_style: bool = True) -> Path:
@@ -17,10 +18,7 @@ def write_json_atomic(path, obj, bop_style: bool = True) -> Path:
         text = "{\n" + ",\n".join(lines) + "\n}\n" if lines else "{}\n"
     else:
         text = json.dumps(obj, indent=2) + "\n"
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-    return path
+    return write_atomic(path, text.encode())
 
 
 def _flat(matrix) -> list[float]:
@@ -187,11 +185,4 @@ def write_ply_mm(path, vertices_mm, triangles, colors=None, normals=None, textur
         vertex_rows["texture_u"], vertex_rows["texture_v"] = np.asarray(texture_uv, dtype=np.float32).T
     face_rows = np.zeros(len(triangles), dtype=[("n", "u1"), ("v", "<i4", (3,))])
     face_rows["n"], face_rows["v"] = 3, triangles
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as handle:
-        handle.write(("\n".join(header) + "\n").encode("ascii"))
-        handle.write(vertex_rows.tobytes())
-        handle.write(face_rows.tobytes())
-    os.replace(tmp, path)
-    return path
+    return write_atomic(path, ("\n".join(header) + "\n").encode("ascii"), vertex_rows.tobytes(), face_rows.tobytes())

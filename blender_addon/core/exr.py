@@ -4,13 +4,13 @@ Reads single- and multi-part scanline files (Blender 4.2 writes one part, 5.0 on
 NONE, ZIPS or ZIP compression; writes single-part ZIP files (the pack's float32 "Z" depth maps).
 """
 
-import os
 import struct
 import zlib
 from pathlib import Path
 
 import numpy as np
 
+from .disk import write_atomic
 from .errors import InputError
 
 MAGIC = 20000630
@@ -71,7 +71,8 @@ def _zip(raw: bytes) -> bytes:
 
 
 def read_exr(path) -> dict[str, np.ndarray]:
-    """All channels of a scanline EXR as float32 HxW arrays keyed by full name, e.g. "ViewLayer.Depth.Z"."""
+    """All channels of a scanline EXR as float32 HxW arrays keyed by full name, e.g. "ViewLayer.Depth.Z".
+    A file that is not an EXR, or is truncated or corrupt, raises InputError naming it and what is wrong."""
     path = Path(path)
     try:
         data = path.read_bytes()
@@ -79,6 +80,13 @@ def read_exr(path) -> dict[str, np.ndarray]:
         raise InputError(f"{path}: cannot read EXR ({error.strerror})") from error
     if len(data) < 8 or struct.unpack_from("<i", data, 0)[0] != MAGIC:
         raise InputError(f"{path}: not an OpenEXR file")
+    try:
+        return _read_channels(data)
+    except (ValueError, IndexError, KeyError, TypeError, struct.error, zlib.error) as error:
+        raise InputError(f"{path}: truncated or corrupt EXR ({len(data)} bytes: {error})") from None
+
+
+def _read_channels(data: bytes) -> dict[str, np.ndarray]:
     multipart = bool(struct.unpack_from("<i", data, 4)[0] & MULTIPART_FLAG)
     headers, pos = [], 8
     while True:
@@ -91,13 +99,15 @@ def read_exr(path) -> dict[str, np.ndarray]:
     for header in headers:
         compression = header["compression"][0]
         if compression not in LINES_PER_BLOCK:
-            raise InputError(f"{path}: EXR compression {compression} is not supported (use NONE or ZIP)")
+            raise ValueError(f"compression {compression} is not supported (NONE, ZIPS or ZIP are)")
         x0, y0, x1, y1 = struct.unpack("<4i", header["dataWindow"])
         width, height = x1 - x0 + 1, y1 - y0 + 1
         lines = LINES_PER_BLOCK[compression]
         chunks = struct.unpack("<i", header["chunkCount"])[0] if "chunkCount" in header else -(-height // lines)
         offsets = np.frombuffer(data, dtype="<u8", count=chunks, offset=pos)
         pos += 8 * chunks
+        if chunks < 1 or offsets.min() < pos or offsets.max() >= len(data):
+            raise ValueError("its chunk offsets point outside the file")
         parts.append((header, width, height, y0, lines, offsets))
     channels, buffer = {}, np.frombuffer(data, dtype=np.uint8)
     for header, width, height, y0, lines, offsets in parts:
@@ -114,6 +124,8 @@ def read_exr(path) -> dict[str, np.ndarray]:
                 at = int(offset) + prefix
                 y, size = struct.unpack_from("<2i", data, at)
                 count = min(lines, y0 + height - y)
+                if at + 8 + size > len(data) or not 0 <= y - y0 < height:
+                    raise ValueError(f"the chunk at byte {at} runs past the end of the file")
                 raw = _unzip(data[at + 8:at + 8 + size], count * row_bytes)
                 rows[y - y0:y - y0 + count] = np.frombuffer(raw, dtype=np.uint8).reshape(count, row_bytes)
         planes, cursor = {}, 0
@@ -158,8 +170,4 @@ def write_depth_exr(path, depth) -> Path:
         chunk = struct.pack("<2i", index * lines, len(block)) + block
         body.append(chunk)
         offset += len(chunk)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as handle:
-        handle.write(struct.pack("<2i", MAGIC, 2) + header + struct.pack(f"<{len(table)}Q", *table) + b"".join(body))
-    os.replace(tmp, path)
-    return path
+    return write_atomic(path, struct.pack("<2i", MAGIC, 2), header, struct.pack(f"<{len(table)}Q", *table), *body)

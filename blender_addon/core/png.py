@@ -1,11 +1,12 @@
 """Exact PNG writing with numpy + zlib (Blender's Python has no PIL/cv2): 8-bit grey/RGB/RGBA, 16-bit grey."""
 
-import os
 import struct
 import zlib
 from pathlib import Path
 
 import numpy as np
+
+from .disk import write_atomic
 
 COLOR_TYPES = {1: 0, 3: 2, 4: 6}
 """Channels -> PNG colour type (grey, RGB, RGBA)."""
@@ -36,9 +37,4 @@ def encode_png(image: np.ndarray) -> bytes:
 
 def write_png(path, image: np.ndarray) -> Path:
     """Write `image` as PNG through a temporary sibling file and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_bytes(encode_png(image))
-    os.replace(tmp, path)
-    return path
+    return write_atomic(path, encode_png(image))

@@ -14,7 +14,7 @@ import numpy as np
 from mathutils import Matrix
 
 from . import camera as camera_maths
-from . import compat, interrupts
+from . import compat, disk, interrupts
 from .config import CyclesSettings
 from .errors import InputError
 from .exr import read_exr
@@ -171,8 +171,13 @@ def _render_exr(scene) -> dict:
         with interrupts.during_render():  # Ctrl-C raises here, never inside Cycles' callbacks
             bpy.ops.render.render(write_still=True, scene=scene.name)
         if os.path.getsize(path) == 0:
-            raise InputError(f"{path}: Cycles wrote no image (render failed or was cancelled)")
-        return read_exr(path)
+            cause = disk.write_cause(path) or "render failed or was cancelled"
+            raise InputError(f"{path}: Cycles wrote no image ({cause})")
+        try:
+            return read_exr(path)
+        except InputError as error:  # a short EXR: Cycles does not report a write that failed
+            cause = disk.write_cause(path)
+            raise InputError(f"{error}{'; ' + cause if cause else ''}") from None
     finally:
         Path(path).unlink(missing_ok=True)
 

@@ -14,6 +14,7 @@ if not __package__:  # run by `blender -b -P blender_addon/scenes/cli.py`: make 
     sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
     __package__ = "blender_addon.scenes"
 
+from ..core.disk import os_error
 from ..core.errors import InputError
 from ..core.interrupts import sigint_recorded
 from ..terminal import command_line_args, run_with_progress_bar
@@ -44,7 +45,7 @@ def run(args) -> tuple[Path, object]:
         if args.workers is not None:
             raise InputError("--workers needs --ray")
         return run_with_progress_bar(render_scene_steps(spec, args.out), PROG, "image"), spec
-    from ..distributed import render_scene_steps_ray
+    from .ray import render_scene_steps_ray
 
     steps = render_scene_steps_ray(spec, args.out, address=args.ray, workers=args.workers)
     return run_with_progress_bar(steps, PROG, "image"), spec
@@ -57,6 +58,9 @@ def main(argv=None) -> int:
             out, spec = run(args)
     except InputError as error:
         print(f"{PROG}: error: {error}", file=sys.stderr)
+        return 2
+    except OSError as error:  # a full disk, say: the previous dataset is untouched
+        print(f"{PROG}: error: {os_error(error)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted, previous dataset left unchanged", file=sys.stderr)

@@ -1,6 +1,11 @@
 """Bad input gets an InputError naming the file and the problem, and leaves nothing behind."""
 
+import re
+import resource
 import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import bpy
 import numpy as np
@@ -13,6 +18,7 @@ from blender_addon.core.errors import InputError
 from blender_addon.core.onboard import onboard
 
 TINY = OnboardConfig(views=12, samples=1, resolution=32)
+REPO = Path(__file__).resolve().parents[2]
 NONFINITE_PLY = b"""ply
 format ascii 1.0
 element vertex 4
@@ -133,3 +139,36 @@ def test_units_auto_warns_about_an_implausible_size_naming_the_file(tmp_path):
     assert len(warnings) == 2
     assert f"{tiny}: diameter 0.0006928 m after units auto -> m is implausible" in warnings[0]
     assert f"{huge}: diameter 34.64 m after units auto -> mm is implausible" in warnings[1]
+
+
+def limited_file_size(limit: int):
+    """preexec_fn: the child may write files of at most `limit` bytes, as on a full disk (`ulimit -f`)."""
+    return lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+
+@pytest.mark.parametrize("model,resolution,limit,names", [
+    ("cube", 32, 32 * 1024, r"cnos_view_\w+\.exr: truncated or corrupt EXR \(32768 bytes: .*\); the file size "
+                            r"limit \(ulimit -f\) of 32768 bytes is reached"),
+    ("ball", 16, 256 * 1024, r"models/obj_000002\.ply: cannot be written \(File too large; the file size limit "
+                             r"\(ulimit -f\)( of \d+ bytes)? is reached\)"),
+])
+def test_a_full_disk_during_onboarding_is_one_line_and_keeps_the_previous_pack(model, resolution, limit, names,
+                                                                               tmp_path):
+    """The per-view EXR that Cycles writes comes out truncated (Cycles reports no error), or a pack file fails
+    with EFBIG: one line naming the file and the cause, exit 2, the previous pack untouched, nothing left."""
+    mesh = trimesh.creation.box((0.05, 0.03, 0.02)) if model == "cube" else \
+        trimesh.creation.icosphere(subdivisions=5, radius=0.03)  # a 1 MB model file
+    mesh.export(tmp_path / f"{model}.stl")
+    pack = onboard([tmp_path / f"{model}.stl"], tmp_path / "pack", OnboardConfig(views=12, samples=1,
+                                                                             resolution=resolution))
+    before = {p.relative_to(pack): p.read_bytes() for p in pack.rglob("*") if p.is_file()}
+    command = [sys.executable, "-m", "blender_addon.cli", str(tmp_path / f"{model}.stl"), "--out", str(pack),
+               "--obj-ids", "2", "--views", "12", "--samples", "1", "--resolution", str(resolution)]
+    done = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=300,
+                          preexec_fn=limited_file_size(limit))
+    assert done.returncode == 2, done.stderr
+    line = done.stderr.replace("\r", "\n").strip().splitlines()[-1]
+    assert "Traceback" not in done.stderr
+    assert re.fullmatch(rf"cnos-onboard: error: \S*{names}", line), line
+    assert {p.relative_to(pack): p.read_bytes() for p in pack.rglob("*") if p.is_file()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".pack.lock", f"{model}.stl", "pack"]

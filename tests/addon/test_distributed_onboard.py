@@ -22,8 +22,9 @@ from PIL import Image
 from blender_addon.core.config import OnboardConfig
 from blender_addon.core.errors import InputError
 from blender_addon.core.onboard import onboard
+from blender_addon.core.onboard_ray import onboard_steps_ray
 from blender_addon.core.steps import run_steps
-from blender_addon.distributed import onboard_steps_ray, render_scene_steps_ray
+from blender_addon.scenes.ray import render_scene_steps_ray
 
 ray = pytest.importorskip("ray")
 
@@ -310,8 +311,8 @@ import os, resource, sys, time
 sys.path.insert(0, {repo!r})
 cores = os.sched_getaffinity(0)
 if sys.argv[1] == "one-core":
-    from blender_addon.distributed import _import_bpy_on_one_core
-    _import_bpy_on_one_core()
+    from blender_addon.core.ray import import_bpy_on_one_core
+    import_bpy_on_one_core()
 import bpy
 assert os.sched_getaffinity(0) == cores  # every core is usable again after the import
 scene = bpy.context.scene
@@ -330,7 +331,7 @@ print(len(os.listdir("/proc/self/task")), cpu, wall)
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2 or not Path("/proc/self/task").is_dir(),
                     reason="needs Linux and 2 cores")
 def test_task_bpy_has_no_spinning_thread_pool(tmp_path):
-    """A Ray task's bpy, imported through _import_bpy_on_one_core, renders one Cycles thread on one core:
+    """A Ray task's bpy, imported through import_bpy_on_one_core, renders one Cycles thread on one core:
     no spare TBB worker spins beside it (measured: 31.7 vs 15.7 CPU-s per model), and all cores stay usable."""
     script = tmp_path / "probe.py"
     script.write_text(PROBE.format(repo=str(REPO)))

@@ -7,6 +7,7 @@ import pytest
 import trimesh
 
 from blender_addon.core import blend
+from blender_addon.core.errors import InputError
 from blender_addon.core.exr import read_exr, write_depth_exr
 from blender_addon.core.model_import import import_model, read_ply_header, read_ply_positions
 
@@ -83,6 +84,36 @@ def test_exr_writer_is_read_by_openexr_and_the_reader_matches_openexr(tmp_path):
         channels = read_exr(tmp_path / "multi.exr")
         np.testing.assert_array_equal(channels["ViewLayer.Combined.A"], rgba[..., 3])
         np.testing.assert_array_equal(channels["ViewLayer.Depth.Z"], z)
+
+
+def test_a_truncated_or_corrupt_exr_is_an_input_error_naming_it(tmp_path):
+    """Cut at every length, or with a byte changed anywhere, an EXR (ZIP single-part as the pack writes it,
+    uncompressed multi-part as Blender 5 writes a render) is read or refused with InputError naming the
+    file, never another exception."""
+    write_depth_exr(tmp_path / "zip.exr", np.random.default_rng(0).uniform(100, 900, (20, 9)).astype(np.float32))
+    parts = [OpenEXR.Part({"compression": OpenEXR.NO_COMPRESSION}, {"RGBA": np.ones((6, 5, 4), np.float32)},
+                          name="ViewLayer.Combined"),
+             OpenEXR.Part({"compression": OpenEXR.NO_COMPRESSION}, {"Z": np.ones((6, 5), np.float32)},
+                          name="ViewLayer.Depth")]
+    OpenEXR.File(parts).write(str(tmp_path / "multi.exr"))
+    rng = np.random.default_rng(1)
+    for name in ("zip.exr", "multi.exr"):
+        whole = (tmp_path / name).read_bytes()
+        broken = tmp_path / f"broken-{name}"
+        cuts = [whole[:length] for length in range(len(whole))]
+        flips = [whole[:at] + bytes([whole[at] ^ 0xFF]) + whole[at + 1:] for at in rng.choice(len(whole), 200)]
+        refused = 0
+        for data in cuts + flips:
+            broken.write_bytes(data)
+            try:
+                read_exr(broken)
+            except InputError as error:
+                assert str(error).startswith(f"{broken}: ") and "\n" not in str(error)
+                refused += 1
+        assert refused >= len(cuts)  # every cut is refused; a changed pixel byte may still read
+        broken.write_bytes(whole[:len(whole) // 2])
+        with pytest.raises(InputError, match=rf"{broken}: truncated or corrupt EXR \({len(whole) // 2} bytes: "):
+            read_exr(broken)
 
 
 def test_gltf_scene_with_several_meshes_becomes_one_object_in_place(tmp_path):

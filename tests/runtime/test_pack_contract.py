@@ -1,9 +1,9 @@
 """The add-on and the runtime agree on the pack layout, the version rule and the pack-commit protocol
 (docs/template-pack.md), without bpy.
 
-The add-on's names live in blender_addon/core/pack_layout.py and its boxes in core/bop_format.py, both plain
-Python loaded from their files; its commit protocol, core/swap.py, is plain Python too (filelock), imported
-without bpy.
+The add-on's names live in blender_addon/core/pack_layout.py (plain Python that imports nothing, loaded from
+its file), its boxes in core/bop_format.py and its commit protocol in core/swap.py: plain Python as well
+(numpy, filelock), imported without bpy.
 """
 
 import ast
@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from blender_addon.core import swap
+from blender_addon.core import bop_format, swap
 from cnos_runtime import pack, pack_commit
 
 REPO = Path(__file__).resolve().parents[2]
@@ -97,7 +97,6 @@ def test_version_rule_agrees(layout):
 
 @pytest.mark.parametrize("mask", [np.zeros((4, 5), bool), np.eye(4, 6, 1, dtype=bool)])
 def test_boxes_agree(mask):
-    bop_format = load_addon_module("bop_format")
     assert bop_format.mask_bbox(mask) == pack.mask_box(mask)
 
 
