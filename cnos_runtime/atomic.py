@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import tempfile
 from collections.abc import Iterator
@@ -18,10 +19,23 @@ def default_mode(directory: bool = False) -> int:
     return (0o777 if directory else 0o666) & ~umask
 
 
+FULL_DISK = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
+"""What a write gets from a full device, a reached file size limit (`ulimit -f`) or quota."""
+
+
+def write_error(path: str | Path, reason: str, errno_value: int | None) -> CnosError:
+    """The one-line error for a failed write of `path` (which keeps its previous content, if any): the system's
+    reason and, for a full disk, that it is one."""
+    hint = "; the disk is full or the file size limit (ulimit -f) is reached" if errno_value in FULL_DISK else ""
+    kept = f"; the previous {Path(path).name} is unchanged" if Path(path).exists() else ""
+    return CnosError(f"{path}: cannot be written ({reason}{hint}){kept}")
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path, suffix: str = ".tmp") -> Iterator[Path]:
     """Yield a temporary path next to `path`; on success it is renamed to `path` with normal permissions,
-    on any exception (Ctrl-C included) it is deleted and `path` keeps its previous content."""
+    on any exception (Ctrl-C included) it is deleted and `path` keeps its previous content. An OSError of the
+    write (a full disk) becomes write_error's CnosError naming `path`, not the temporary file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, temp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
@@ -31,6 +45,8 @@ def atomic_path(path: str | Path, suffix: str = ".tmp") -> Iterator[Path]:
         yield temp
         os.chmod(temp, default_mode())
         os.replace(temp, path)
+    except OSError as error:
+        raise write_error(path, error.strerror or str(error), error.errno) from None
     finally:
         temp.unlink(missing_ok=True)
 

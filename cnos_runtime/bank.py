@@ -14,6 +14,7 @@ reads only the templates asked for (`read_patches`), so a large bank is never lo
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -24,7 +25,7 @@ from safetensors.torch import save_file
 from tqdm import tqdm
 
 from . import __version__
-from .atomic import atomic_path
+from .atomic import atomic_path, write_error
 from .config import PreprocessConfig
 from .descriptors import Descriptor
 from .errors import CnosError
@@ -178,8 +179,17 @@ def save_bank(bank: Bank, path: str | Path) -> Path:
             tensors[key] = getattr(bank, key).contiguous()
     metadata = {key: json.dumps(value) for key, value in bank.metadata.items()}
     with atomic_path(path) as temp:
-        save_file(tensors, str(temp), metadata=metadata)
+        try:
+            save_file(tensors, str(temp), metadata=metadata)
+        except Exception as error:  # safetensors reports a failed write as its own error type
+            raise write_error(path, *_os_reason(str(error))) from None
     return path
+
+
+def _os_reason(message: str) -> tuple[str, int | None]:
+    """The system's reason and errno in a safetensors error ('... I/O error: File too large (os error 27)')."""
+    found = re.search(r"(?:I/O error: )?([^:]*?) \(os error (\d+)\)", message)
+    return (found[1], int(found[2])) if found else (message.splitlines()[0], None)
 
 
 def _read(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any], tuple[int, ...] | None]:

@@ -1,6 +1,10 @@
 """Banks: built from a synthetic pack with real descriptors, one safetensors file, checked on load."""
 
 import hashlib
+import resource
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,6 +21,8 @@ from cnos_runtime.descriptors import RANDOM_WEIGHTS, build_descriptor
 from cnos_runtime.errors import CnosError
 from cnos_runtime.pack import load_pack
 from cnos_runtime.preprocess import crop_proposals, crop_templates
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
@@ -163,7 +169,8 @@ def test_failed_write_keeps_previous_bank(pack, lite0, tmp_path, monkeypatch):
     monkeypatch.setattr(bank_module, "save_file", crash)
     with pytest.raises(KeyboardInterrupt):
         save_bank(bank, out)
-    assert out.read_bytes() == before and [p.name for p in tmp_path.iterdir()] == ["bank.safetensors", "pack"]
+    assert out.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".pack.lock", "bank.safetensors", "pack"]
 
 
 def test_uneven_views_and_empty_masks_are_refused(tmp_path, lite0):
@@ -193,3 +200,23 @@ def test_lite0_bank_recognises_a_template_colour(tmp_path, lite0):
         query = lite0(crop_proposals(image, mask[None], PreprocessConfig(query_background="black")))[0]
         scores = (bank.descriptors @ query).mean(dim=1)
         assert int(scores.argmax()) == index, scores
+
+
+def test_a_full_disk_names_the_bank_file_and_keeps_the_old_bank(pack, lite0, tmp_path):
+    """`cnos bank` with the file size limited below the bank's size (what a full disk looks like to it)."""
+    out = save_bank(build_bank(pack, lite0, progress=False), tmp_path / "existing.safetensors")
+    before = out.read_bytes()
+    limit = len(before) // 2
+
+    def limited():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    done = subprocess.run([sys.executable, "-m", "cnos_runtime.cli", "bank", str(pack.root), "--descriptor",
+                           "efficientnet_lite0", "--out", str(out)], cwd=REPO, capture_output=True, text=True,
+                          timeout=300, preexec_fn=limited)
+    assert done.returncode == 1, done.stderr
+    (line,) = [line for line in done.stderr.replace("\r", "\n").splitlines() if "error" in line]
+    assert line == (f"cnos bank: error: {out}: cannot be written (File too large; the disk is full or the file "
+                    "size limit (ulimit -f) is reached); the previous existing.safetensors is unchanged")
+    assert out.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".pack.lock", "existing.safetensors", "pack"]
