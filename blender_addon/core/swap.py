@@ -1,5 +1,9 @@
 """Replacing an output folder atomically, under an OS file lock, with a journal that survives a crash at any step.
 
+This is the pack-commit protocol of docs/template-pack.md; the runtime implements the same protocol in
+cnos_runtime/pack_commit.py (the two never import each other), and tests/runtime/test_pack_contract.py holds
+both to the same file names and journal.
+
 Writers hold `OutputLock(out_dir)` (a `.NAME.lock` file beside the folder) from reading the old folder to the
 commit, so two runs into one folder are serialised and none overwrites the other's work. The new folder is
 written into a hidden `.NAME.partial-*` sibling; `commit` then runs these steps:
