@@ -1,4 +1,4 @@
-"""Why a file could not be written whole: the process's file size limit (`ulimit -f`) or a full device.
+"""Writing files whole, and saying why a write failed: the file size limit (`ulimit -f`) or a full device.
 
 Both look alike to a program: writes fail with EFBIG or ENOSPC, and a writer in C (Cycles) may leave a
 truncated file without reporting it. Python ignores SIGXFSZ, so a write past the limit is an OSError here.
@@ -6,8 +6,13 @@ truncated file without reporting it. Python ignores SIGXFSZ, so a write past the
 
 import errno
 import os
-import resource
+import shutil
 from pathlib import Path
+
+try:
+    import resource
+except ImportError:  # Windows has no file size limit to ask about
+    resource = None
 
 from .errors import InputError
 
@@ -16,25 +21,33 @@ LOW_SPACE = 1 << 20
 """Free bytes below which a device counts as full."""
 
 
-def write_cause(path) -> str:
-    """The likely reason a file at `path` came out short: 'the file size limit ... is reached', 'no space left
-    on the device', or '' when neither holds."""
-    path = Path(path)
+def size_limit() -> int | None:
+    """The process's file size limit in bytes (`ulimit -f`), None when there is none."""
+    if resource is None:
+        return None
     limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    return None if limit == resource.RLIM_INFINITY else limit
+
+
+def write_cause(path) -> str:
+    """The likely reason the file at `path` came out short: 'the file size limit ... is reached', 'no space
+    left on the device', or '' when neither holds."""
+    path = Path(path)
+    limit = size_limit()
     try:
         size = path.stat().st_size if path.is_file() else 0
     except OSError:
         size = 0
-    if limit != resource.RLIM_INFINITY and size >= limit:
+    if limit is not None and size >= limit:
         return f"the file size limit (ulimit -f) of {limit} bytes is reached"
     folder = path if path.is_dir() else path.parent
     while not folder.exists() and folder != folder.parent:
         folder = folder.parent
     try:
-        stats = os.statvfs(folder)
+        free = shutil.disk_usage(folder).free
     except OSError:
         return ""
-    return "no space left on the device" if stats.f_bavail * stats.f_frsize < LOW_SPACE else ""
+    return "no space left on the device" if free < LOW_SPACE else ""
 
 
 def write_atomic(path, *chunks: bytes) -> Path:
@@ -55,14 +68,14 @@ def write_atomic(path, *chunks: bytes) -> Path:
 
 
 def os_error(error: OSError, path=None) -> InputError:
-    """A one-line InputError for an OSError: the file (the error's, else `path`) and the system's reason; for a
-    full device or a reached file size limit, that the file cannot be written and which of the two it is."""
+    """A one-line InputError for an OSError: the file (the error's, else `path`) and the system's reason; a
+    write that failed for a full device, a quota or the file size limit says that the file cannot be written."""
     filename = error.filename or path
     where = f"{filename}: " if filename else ""
     reason = error.strerror or str(error)
     if error.errno not in FULL:
         return InputError(f"{where}{reason}")
-    cause = write_cause(filename) if filename else ""
-    if not cause:
-        cause = "the file size limit (ulimit -f) is reached" if error.errno == errno.EFBIG else "the disk is full"
-    return InputError(f"{where}cannot be written ({reason}; {cause})")
+    if error.errno == errno.EFBIG:
+        limit = size_limit()
+        reason += f"; the file size limit (ulimit -f){f' of {limit} bytes' if limit else ''} is reached"
+    return InputError(f"{where}cannot be written ({reason})")

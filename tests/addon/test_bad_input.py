@@ -172,3 +172,30 @@ def test_a_full_disk_during_onboarding_is_one_line_and_keeps_the_previous_pack(m
     assert re.fullmatch(rf"cnos-onboard: error: \S*{names}", line), line
     assert {p.relative_to(pack): p.read_bytes() for p in pack.rglob("*") if p.is_file()} == before
     assert sorted(p.name for p in tmp_path.iterdir()) == [".pack.lock", f"{model}.stl", "pack"]
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 256 KiB tmpfs: room for one small object's templates, not two."""
+    folder = tmp_path / "disk"
+    folder.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(folder)],
+                      capture_output=True).returncode:
+        pytest.skip("mounting a tmpfs needs root with CAP_SYS_ADMIN")
+    yield folder
+    subprocess.run(["umount", str(folder)], check=True)
+
+
+def test_a_full_device_during_onboarding_is_one_line_and_keeps_the_previous_pack(small_disk, tmp_path):
+    trimesh.creation.box((0.05, 0.03, 0.02)).export(tmp_path / "cube.stl")
+    command = [sys.executable, "-m", "blender_addon.cli", str(tmp_path / "cube.stl"), "--out",
+               str(small_disk / "pack"), "--views", "12", "--samples", "1", "--resolution", "32", "--no-depth"]
+    assert subprocess.run(command + ["--obj-ids", "1"], cwd=REPO, capture_output=True, timeout=300).returncode == 0
+    before = {p.relative_to(small_disk): p.read_bytes() for p in small_disk.rglob("*") if p.is_file()}
+    done = subprocess.run(command + ["--obj-ids", "2"], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2, done.stderr
+    line = done.stderr.replace("\r", "\n").strip().splitlines()[-1]
+    assert "Traceback" not in done.stderr
+    assert re.fullmatch(rf"cnos-onboard: error: {small_disk}/\.pack\.partial-\S+/templates/000002/\S+\.png: "
+                        r"cannot be written \(No space left on device\)", line), line
+    assert {p.relative_to(small_disk): p.read_bytes() for p in small_disk.rglob("*") if p.is_file()} == before
