@@ -3,6 +3,8 @@ step of a commit are recovered without ever bringing an old folder back."""
 
 import importlib.util
 import json
+import os
+import signal
 import subprocess
 import sys
 import textwrap
@@ -77,19 +79,28 @@ def test_pbr_templates_arriving_while_onboarding_renders_waits_for_it(tmp_path):
     deadline = time.time() + 120
     while time.time() < deadline and onboarding.poll() is None and not list(tmp_path.glob(".pack.partial-*")):
         time.sleep(0.05)
-    templates = subprocess.run(pbr, cwd=REPO, capture_output=True, text=True, timeout=600)
+    os.kill(onboarding.pid, signal.SIGSTOP)  # held mid-render (with its lock) until pbr-templates waits for it
+    log = tmp_path.parent / f"{tmp_path.name}-pbr.err"
+    templates = subprocess.Popen(pbr, cwd=REPO, stdout=subprocess.DEVNULL, stderr=log.open("w"))
+    while time.time() < deadline + 120 and templates.poll() is None and "waiting for another" not in log.read_text():
+        time.sleep(0.1)
+    os.kill(onboarding.pid, signal.SIGCONT)
     _, onboard_err = onboarding.communicate(timeout=600)
-    assert (onboarding.returncode, templates.returncode) == (0, 0), (onboard_err, templates.stderr)
-    assert f"waiting for another run writing {pack} to finish" in templates.stderr
+    assert (onboarding.returncode, templates.wait(timeout=600)) == (0, 0), (onboard_err, log.read_text())
+    assert f"waiting for another run writing {pack} to finish" in log.read_text()
     assert json.loads((pack / "pack.json").read_text())["viewpoints"]["source"] == "train_pbr"
     assert [entry["obj_id"] for entry in json.loads((pack / "pack.json").read_text())["objects"]] == [1]
     before = {p.relative_to(pack): p.read_bytes() for p in pack.rglob("*") if p.is_file()}
+    log = tmp_path.parent / f"{tmp_path.name}-onboard.err"
     with pack_commit.PackLock(pack):  # a pbr-templates run holds the pack: the onboarding waits, then refuses
-        onboarding = subprocess.Popen(onboard, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        time.sleep(5)
-        assert onboarding.poll() is None
-    _, onboard_err = onboarding.communicate(timeout=600)
-    assert onboarding.returncode == 2 and "waiting for another run writing" in onboard_err
+        onboarding = subprocess.Popen(onboard, cwd=REPO, stdout=subprocess.DEVNULL, stderr=log.open("w"))
+        deadline = time.time() + 120
+        while time.time() < deadline and onboarding.poll() is None and "waiting for another" not in log.read_text():
+            time.sleep(0.1)
+        assert onboarding.poll() is None, log.read_text()
+    assert onboarding.wait(timeout=600) == 2
+    onboard_err = log.read_text()
+    assert f"waiting for another run writing {pack} to finish" in onboard_err
     assert onboard_err.strip().splitlines()[-1].startswith(f"cnos-onboard: error: {pack}: the pack was made with")
     assert {p.relative_to(pack): p.read_bytes() for p in pack.rglob("*") if p.is_file()} == before
     assert sorted(p.name for p in tmp_path.iterdir()) == [".pack.lock", "box.stl", "pack", "synth"]
