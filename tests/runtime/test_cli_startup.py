@@ -8,7 +8,7 @@ import pytest
 from cnos_runtime.cli import COMMANDS
 
 HEAVY = ("torch", "torchvision", "timm", "cv2", "pycocotools", "matplotlib", "safetensors", "segment_anything",
-         "ultralytics", "skimage", "efficientnet_lite_pytorch")
+         "ultralytics", "skimage", "efficientnet_lite_pytorch", "open3d", "trimesh")
 
 # Parses its argv with the real parser (--help exits) and reports at exit which heavy modules were imported.
 PROBE = f"""
