@@ -33,7 +33,6 @@ import dataclasses
 import json
 import os
 import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -44,6 +43,7 @@ sys.path.insert(0, str(REPO / "tests"))  # raster.py: the tests' independent num
 
 import bpy  # noqa: E402
 import numpy as np  # noqa: E402
+from bop_toolkit_job import run_side  # noqa: E402
 from PIL import Image  # noqa: E402
 from pycocotools import mask as mask_utils  # noqa: E402
 from raster import iou, rasterise_depth  # noqa: E402
@@ -183,16 +183,7 @@ def infer_and_evaluate(dataset: Path, pack: Path, boptk: Path, proposals: str) -
 
 def side(python: str, toolkit: Path, datasets: Path, tasks: list, log: Path) -> None:
     """Run bop_toolkit_side.py with bop_toolkit's Python; its output goes to LOG, a failure stops here."""
-    job = log.with_suffix(".job.json")
-    job.write_text(json.dumps({"toolkit": str(toolkit), "datasets_path": str(datasets), "dataset": BOP_NAME,
-                               "tasks": tasks}, default=str))
-    env = {**os.environ, "EGL_PLATFORM": "surfaceless", "BOP_PATH": str(datasets)}
-    env.pop("PYTHONPATH", None)
-    with open(log, "w") as handle:
-        done = subprocess.run([python, str(REPO / "benchmarks" / "bop_toolkit_side.py"), str(job)], env=env,
-                              stdout=handle, stderr=subprocess.STDOUT)
-    if done.returncode:
-        sys.exit(f"bop_toolkit failed (exit {done.returncode}); its output: {log}\n" + log.read_text()[-3000:])
+    run_side(python, toolkit, datasets, BOP_NAME, tasks, log)
 
 
 def box_diff(a, b) -> int:

@@ -10,10 +10,15 @@
   depth and RGB, saved as `depth_SCENE_IM_GT` (float32 mm) and `rgb_SCENE_IM_GT` (uint8) arrays;
 - `{"parse": [names], "out": JSON}`: `inout.parse_result_filename` on each name.
 
+Scripts that start others as `python SCRIPT ...` (eval_bop19_pose.py runs eval_calc_errors.py and
+eval_calc_scores.py so) find a `python` shim first on PATH that runs them here too (`--exec JOB SCRIPT ARGS`),
+with the same dataset description.
+
 bop_toolkit knows datasets by name only (`dataset_params`). Our folders are registered under a BOP name
 ("ycbv": classic layout, PNG images): `get_split_params` and `get_model_params` are wrapped to describe the
 folder that is really there (scene ids present, image size read from the images, obj ids from
-models_info.json), as the golden figures of tests/runtime/test_bop_conformance.py were made. Everything else
+models_info.json; model paths in `models_MODELTYPE/`, e.g. `models_eval/`), as the golden figures of
+tests/runtime/test_bop_conformance.py and test_pose_conformance.py were made. Everything else
 is bop_toolkit's code. Needs EGL_PLATFORM=surfaceless for vispy's EGL backend on a machine without a display.
 """
 
@@ -21,6 +26,7 @@ import ast
 import json
 import os
 import sys
+import tempfile
 from pathlib import Path
 
 
@@ -41,14 +47,14 @@ def describe_real_folder(dataset_params, inout) -> None:
         params = model_params(datasets_path, dataset_name, model_type)
         info = Path(datasets_path) / dataset_name / "models" / "models_info.json"
         params["obj_ids"] = sorted(int(key) for key in json.loads(info.read_text()))
-        params["model_tpath"] = str(info.parent / "obj_{obj_id:06d}.ply")
+        folder = "models" + (f"_{model_type}" if model_type else "")  # models_eval/ for the pose errors
+        params["model_tpath"] = str(Path(datasets_path) / dataset_name / folder / "obj_{obj_id:06d}.ply")
         return params
 
     dataset_params.get_split_params, dataset_params.get_model_params = get_split_params, get_model_params
 
 
-def run_script(toolkit: Path, name: str, argv: list, params: dict) -> None:
-    path = toolkit / "scripts" / f"{name}.py"
+def run_script(path: Path, argv: list, params: dict) -> None:
     tree = ast.parse(path.read_text(), str(path))
     if params:
         at = next(i for i, node in enumerate(tree.body) if isinstance(node, ast.Assign)
@@ -87,18 +93,35 @@ def render_split(dataset_root: Path, split: str, out: Path) -> None:
     np.savez_compressed(out, **arrays)
 
 
-def main(job_path: str) -> None:
-    job = json.loads(Path(job_path).read_text())
+def python_shim(job_path: str) -> Path:
+    """A folder holding an executable `python` that runs `bop_toolkit_side.py --exec JOB SCRIPT ARGS...`:
+    first on PATH, it catches the `python SCRIPT ...` subprocesses eval_bop19_pose.py starts, so that its
+    eval_calc_errors.py / eval_calc_scores.py run unchanged but see the same dataset description."""
+    folder = Path(tempfile.mkdtemp(prefix="boptk-python-"))
+    shim = folder / "python"
+    shim.write_text(f'#!/bin/sh\nexec "{sys.executable}" "{Path(__file__).resolve()}" --exec "{job_path}" "$@"\n')
+    shim.chmod(0o755)
+    return folder
+
+
+def setup(job: dict):
     toolkit = Path(job["toolkit"]).resolve()
     sys.path.insert(0, str(toolkit))
     os.environ["BOP_PATH"] = job["datasets_path"]
     from bop_toolkit_lib import dataset_params, inout
 
     describe_real_folder(dataset_params, inout)
+    return toolkit, inout
+
+
+def main(job_path: str) -> None:
+    job = json.loads(Path(job_path).read_text())
+    toolkit, inout = setup(job)
+    os.environ["PATH"] = f"{python_shim(job_path)}{os.pathsep}{os.environ.get('PATH', '')}"
     dataset_root = Path(job["datasets_path"]) / job["dataset"]
     for task in job["tasks"]:
         if "script" in task:
-            run_script(toolkit, task["script"], task.get("argv", []), task.get("params", {}))
+            run_script(toolkit / "scripts" / f"{task['script']}.py", task.get("argv", []), task.get("params", {}))
         elif "render" in task:
             render_split(dataset_root, task["render"], Path(task["out"]))
         else:
@@ -107,4 +130,8 @@ def main(job_path: str) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1])
+    if sys.argv[1] == "--exec":  # a `python SCRIPT ARGS...` started by a bop_toolkit script
+        setup(json.loads(Path(sys.argv[2]).read_text()))
+        run_script(Path(sys.argv[3]), sys.argv[4:], {})
+    else:
+        main(sys.argv[1])

@@ -15,7 +15,8 @@ threshold of correctness (eval_calc_scores.py, visib_gt_min = -1):
 
 AR_VSD, AR_MSSD and AR_MSPD are the means of those recalls over the thresholds (and taus), AR their mean.
 VSD needs the test depth images; a dataset without them is scored on MSSD and MSPD only (AR_VSD and AR are
-then None, and `vsd_skipped` says why). VSD renders depth with Open3D's ray caster (depth_render.py).
+then None, and `vsd_skipped` says why). VSD renders depth with Open3D's ray caster (depth_render.py), with
+the pixel centres of bop_toolkit's vispy renderer.
 """
 
 from __future__ import annotations
@@ -39,6 +40,9 @@ VSD_DELTAS = {"itodd": 5.0}  # mm; 15 for every other BOP dataset (eval_bop19_po
 VSD_DELTA = 15.0
 TIME_TOLERANCE_S = 0.001  # bop_toolkit's check_consistent_timings
 REFERENCE_WIDTH = 640.0  # MSPD thresholds are in pixels of a 640-px wide image
+# bop_toolkit renders VSD's depth with vispy (OpenGL), whose pixel centres sit half a pixel from OpenCV's; VSD
+# is rendered so too, for the scores to equal BOP's (docs/pose-eval.md)
+VSD_PIXEL_OFFSET = 0.5
 
 
 @dataclass(frozen=True)
@@ -93,11 +97,13 @@ class Model:
 
 @dataclass
 class EstimateErrors:
-    """The errors of one evaluated estimate: errors[type][gt_id] is a list (one value, or one per VSD tau)."""
+    """The errors of one evaluated estimate: errors[type][gt_id] is a list (one value, or one per VSD tau).
+    est_id: its index among the estimates of its object in its image, in the file's order (bop_toolkit's)."""
 
     scene_id: int
     im_id: int
     obj_id: int
+    est_id: int
     score: float
     errors: dict[str, dict[int, list[float]]]
 
@@ -238,7 +244,8 @@ def estimate_errors(rows: list[PoseRow], layout: bop_io.DatasetLayout, targets: 
     if "vsd" in types:
         from .depth_render import DepthRenderer
 
-        renderer = DepthRenderer({obj_id: (m.points, m.triangles) for obj_id, m in models.items()})
+        renderer = DepthRenderer({obj_id: (m.points, m.triangles) for obj_id, m in models.items()},
+                                 VSD_PIXEL_OFFSET)
     results, ground_truth, widths = [], {}, {}
     bar = tqdm(total=sum(len(images) for images in targets.values()), desc="pose errors", unit="image",
                disable=not progress)
@@ -266,8 +273,9 @@ def image_errors(image: ImageScene, scene_id: int, im_id: int, im_targets: dict,
     results = []
     for obj_id, target in im_targets.items():
         model = models[obj_id]
-        ranked = sorted(estimates.get((scene_id, im_id, obj_id), []), key=lambda row: row.score, reverse=True)
-        for row in ranked[:target["inst_count"]]:
+        ranked = sorted(enumerate(estimates.get((scene_id, im_id, obj_id), [])), key=lambda x: x[1].score,
+                        reverse=True)
+        for est_id, row in ranked[:target["inst_count"]]:
             errors: dict[str, dict[int, list[float]]] = {name: {} for name in types}
             est_depth = None
             for gt_id, gt in enumerate(image.gts):
@@ -293,7 +301,7 @@ def image_errors(image: ImageScene, scene_id: int, im_id: int, im_targets: dict,
                 if "mspd" in types:
                     errors["mspd"][gt_id] = [pose_errors.mspd(row.R, row.t, R_g, t_g, image.K, model.points,
                                                               model.symmetries)]
-            results.append(EstimateErrors(scene_id, im_id, obj_id, row.score, errors))
+            results.append(EstimateErrors(scene_id, im_id, obj_id, est_id, row.score, errors))
     return results
 
 
