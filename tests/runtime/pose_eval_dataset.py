@@ -152,8 +152,8 @@ def write_dataset(root: Path, seed: int = 18) -> dict:
             visible = (single > 0) & (single <= combined)
             fract = float(visible.sum() / max((single > 0).sum(), 1))
             ys, xs = np.nonzero(single > 0)
-            infos.append({"bbox_obj": [int(xs.min()), int(ys.min()), int(xs.max() - xs.min()), int(ys.max() - ys.min())],
-                          "bbox_visib": [0, 0, 1, 1], "px_count_all": int((single > 0).sum()),
+            box = [int(xs.min()), int(ys.min()), int(xs.max() - xs.min()), int(ys.max() - ys.min())]
+            infos.append({"bbox_obj": box, "bbox_visib": [0, 0, 1, 1], "px_count_all": int((single > 0).sum()),
                           "px_count_valid": int((single > 0).sum()), "px_count_visib": int(visible.sum()),
                           "visib_fract": fract})
             counts[obj_id] = counts.get(obj_id, 0) + (fract >= 0.1)
