@@ -38,7 +38,7 @@ import pose_eval_dataset  # noqa: E402
 from bop_toolkit_job import run_side  # noqa: E402
 
 from cnos_runtime import bop_io, pose_eval  # noqa: E402
-from cnos_runtime.pose_results import PoseRow, read_pose_results, write_pose_results  # noqa: E402
+from cnos_runtime.pose_results import read_pose_results  # noqa: E402
 
 BOP_NAME, LMO_NAME = "ycbv", "lmo"  # BOP names the folders are registered under (15 mm VSD delta for ycbv)
 LMO = REPO.parent / "shared" / "data" / "real" / "lmo_dev"
@@ -50,16 +50,8 @@ THRESHOLDS = {"vsd": pose_eval.BOP19_FRACTIONS, "mssd": pose_eval.BOP19_FRACTION
 
 def lmo_results(folder: Path) -> list[Path]:
     """lmo_dev's GT poses as a results CSV, and the same shifted by LMO_SHIFT_MM along x (mm, camera frame)."""
-    layout = bop_io.DatasetLayout(LMO)
-    gt = [(scene_id, im_id, instance) for scene_id in layout.scene_ids()
-          for im_id, instances in bop_io.load_scene_gt(layout.scene_gt_path(scene_id)).items()
-          for instance in instances]
-    paths = []
-    for method, shift in zip(LMO_METHODS, (0.0, LMO_SHIFT_MM), strict=True):
-        rows = [PoseRow(scene_id, im_id, g["obj_id"], 1.0, g["cam_R_m2c"], g["cam_t_m2c"] + [shift, 0.0, 0.0], 0.1)
-                for scene_id, im_id, g in gt]
-        paths.append(write_pose_results(folder / f"{method}_{LMO_NAME}-test.csv", rows))
-    return paths
+    return [pose_eval_dataset.write_gt_results(LMO, folder / f"{method}_{LMO_NAME}-test.csv", (shift, 0.0, 0.0))
+            for method, shift in zip(LMO_METHODS, (0.0, LMO_SHIFT_MM), strict=True)]
 
 
 def our_errors(results: Path, root: Path, types) -> dict:

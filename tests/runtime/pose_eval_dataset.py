@@ -16,7 +16,8 @@ project renderer, so that bop_toolkit and `cnos eval-pose` score the same files:
 1-40 degrees, turned about a symmetry axis (correct under MSSD/MSPD), far away, plus low-scored extras
 beyond inst_count, equal scores, an object absent from its image and an image that is no target.
 `python pose_eval_dataset.py OUT` writes the dataset to OUT/posetest and the results to
-OUT/results/cnos_posetest-test.csv (how the golden values of test_pose_conformance.py were made).
+OUT/results/cnos_posetest-test.csv; benchmarks/pose_conformance.py scores them with bop_toolkit (how the golden
+values of test_pose_conformance.py were made). `write_gt_results` writes any dataset's GT poses as results.
 """
 
 from __future__ import annotations
@@ -30,6 +31,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from raster import rasterise_depth  # noqa: E402
+
+from cnos_runtime import bop_io  # noqa: E402
+from cnos_runtime.pose_results import PoseRow, write_pose_results  # noqa: E402
 
 W, H = 256, 192
 K = np.array([[300.0, 0.0, 128.3], [0.0, 300.0, 95.7], [0.0, 0.0, 1.0]])
@@ -217,6 +221,17 @@ def write_results(path: Path, rows) -> None:
                      f"{' '.join(repr(float(v)) for v in np.ravel(t))},{time}")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n")
+
+
+def write_gt_results(root: Path, path: Path, shift=(0.0, 0.0, 0.0), time: float = 0.1) -> Path:
+    """Every GT instance of the BOP dataset at `root` (test split) as an estimate scored 1, moved by `shift`
+    (mm, camera frame), written as a results CSV at `path`."""
+    layout = bop_io.DatasetLayout(root)
+    rows = [PoseRow(scene_id, im_id, gt["obj_id"], 1.0, gt["cam_R_m2c"], gt["cam_t_m2c"] + np.asarray(shift), time)
+            for scene_id in layout.scene_ids()
+            for im_id, instances in bop_io.load_scene_gt(layout.scene_gt_path(scene_id)).items()
+            for gt in instances]
+    return write_pose_results(path, rows)
 
 
 def write_all(out: Path) -> tuple[Path, Path]:

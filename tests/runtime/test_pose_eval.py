@@ -198,17 +198,9 @@ LMO_SHIFT = 10.0
 
 @pytest.fixture(scope="module")
 def lmo(shared_real, tmp_path_factory):
-    root = shared_real / "lmo_dev"
-    layout = bop_io.DatasetLayout(root)
-    folder = tmp_path_factory.mktemp("lmo")
-    rows, shifted = [], []
-    for im_id, instances in bop_io.load_scene_gt(layout.scene_gt_path(2)).items():
-        for gt in instances:
-            rows.append(PoseRow(2, im_id, gt["obj_id"], 1.0, gt["cam_R_m2c"], gt["cam_t_m2c"], 0.1))
-            shifted.append(PoseRow(2, im_id, gt["obj_id"], 1.0, gt["cam_R_m2c"],
-                                   gt["cam_t_m2c"] + [LMO_SHIFT, 0.0, 0.0], 0.1))
-    return (root, write_pose_results(folder / "cnosgt_lmo-test.csv", rows),
-            write_pose_results(folder / "cnosshift10_lmo-test.csv", shifted))
+    root, folder = shared_real / "lmo_dev", tmp_path_factory.mktemp("lmo")
+    return (root, ped.write_gt_results(root, folder / "cnosgt_lmo-test.csv"),
+            ped.write_gt_results(root, folder / "cnosshift10_lmo-test.csv", (LMO_SHIFT, 0.0, 0.0)))
 
 
 def test_lmo_dev_ground_truth_scores_one_and_says_vsd_needs_depth(lmo, capsys):

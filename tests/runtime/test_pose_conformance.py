@@ -1,0 +1,53 @@
+"""`cnos eval-pose` against bop_toolkit's eval_bop19_pose.py (golden values made by benchmarks/pose_conformance.py
+with thodan/bop_toolkit, commit in the golden file, run unchanged in a scratch venv; renderer vispy).
+
+MSSD and MSPD involve no renderer: every recall equals bop_toolkit's. VSD renders depth: bop_toolkit with vispy
+(OpenGL rasterisation), the project with Open3D's ray caster at the same pixel centres. Their depths differ at
+silhouette edges, the per-estimate VSD errors by up to ~0.001 (docs/pose-eval.md); an error that close to a
+threshold moves one instance across it, 1/18 of one recall of the 100, so AR_VSD may differ by ~6e-4 here.
+"""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import pose_eval_dataset as ped  # noqa: E402
+
+from cnos_runtime.cli import main  # noqa: E402
+
+GOLDEN = json.loads((Path(__file__).parent / "golden" / "pose_conformance.json").read_text())
+VSD_AR_TOLERANCE = 1e-3  # a renderer difference may flip an instance at a threshold (see the docstring)
+
+
+def scores(results: Path, dataset: Path, tmp_path: Path) -> dict:
+    out = tmp_path / f"scores_{results.stem}.json"
+    assert main(["eval-pose", str(results), "--dataset", str(dataset), "--out", str(out)]) == 0
+    return json.loads(out.read_text())
+
+
+def test_synthetic_dataset_scores_as_bop_toolkit(tmp_path):
+    root, results = ped.write_all(tmp_path)
+    ours, theirs = scores(results, root, tmp_path), GOLDEN["synthetic"]
+    for kind in ("mssd", "mspd"):
+        np.testing.assert_allclose(ours["recalls"][kind], theirs["recalls"][kind], rtol=0, atol=1e-9)
+        assert ours[f"AR_{kind.upper()}"] == pytest.approx(theirs[f"AR_{kind.upper()}"], abs=1e-9)
+    assert ours["AR_VSD"] == pytest.approx(theirs["AR_VSD"], abs=VSD_AR_TOLERANCE)
+    flipped = np.abs(np.subtract(ours["recalls"]["vsd"], theirs["recalls"]["vsd"]))
+    assert flipped.max() <= 1 / ours["counts"]["valid_gt"] + 1e-9 and (flipped > 1e-9).sum() <= 3
+    assert ours["AR"] == pytest.approx(theirs["AR"], abs=VSD_AR_TOLERANCE / 3)
+    assert ours["average_time_per_image"] == pytest.approx(theirs["average_time_per_image"], abs=1e-12)
+    assert 0.2 < ours["AR"] < 0.8  # the perturbations make a score that is neither 0 nor 1
+
+
+@pytest.mark.parametrize("method, shift", [("cnosgt", 0.0), ("cnosshift10", 10.0)])
+def test_lmo_dev_scores_as_bop_toolkit(shared_real, tmp_path, method, shift):
+    root = shared_real / "lmo_dev"
+    results = ped.write_gt_results(root, tmp_path / f"{method}_lmo-test.csv", (shift, 0.0, 0.0))
+    ours, theirs = scores(results, root, tmp_path), GOLDEN[f"lmo_dev {method}_lmo-test.csv"]
+    for kind in ("mssd", "mspd"):
+        np.testing.assert_allclose(ours["recalls"][kind], theirs["recalls"][kind], rtol=0, atol=1e-9)
+        assert ours[f"AR_{kind.upper()}"] == pytest.approx(theirs[f"AR_{kind.upper()}"], abs=1e-9)
