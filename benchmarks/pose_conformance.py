@@ -4,18 +4,22 @@ Scores, with the project's code (cnos_runtime.pose_eval, as `cnos eval-pose`):
 
 - the synthetic dataset of tests/runtime/pose_eval_dataset.py (depth, a symmetric cylinder and box, occlusion,
   two instances of one object, dropped depth pixels) and its results CSV of perturbed estimates;
-- if ../shared/data/real/lmo_dev is there (real LM-O, no depth): its ground-truth poses as estimates, and the
-  same shifted by LMO_SHIFT_MM along the camera's x axis (MSSD and MSPD only).
+- `lmo_dev`, if ../shared/data/real/lmo_dev is there (real LM-O, no depth): its ground-truth poses as
+  estimates, and the same shifted by LMO_SHIFT_MM along the camera's x axis (MSSD and MSPD only);
+- `lmo_rgbd`: LM-O dev's image 3 with the real depth of ../shared/data/real/lm_example (the same photo), with
+  the estimates of pose_eval_dataset.estimates (exact, shifted, turned, symmetric, far away): VSD on real depth.
 
 With `--bop-toolkit DIR --bop-python PY` (a thodan/bop_toolkit checkout and a Python with its requirements:
 vispy, PyOpenGL, scipy, ...), bop_toolkit's scripts run unchanged in a subprocess with that Python
 (benchmarks/bop_toolkit_side.py): `eval_bop19_pose.py --num_workers 1` (renderer vispy) on the synthetic
-dataset registered as "ycbv", and `eval_calc_errors.py` + `eval_calc_scores.py` (MSSD and MSPD with
-eval_bop19_pose's settings) on lmo_dev registered as "lmo". The script prints both sides' AR, the recalls per
-threshold and the per-estimate errors side by side; `--write-golden` stores bop_toolkit's figures in
-tests/runtime/golden/pose_conformance.json (what tests/runtime/test_pose_conformance.py checks).
+dataset registered as "ycbv" and on lmo_rgbd registered as "lmo", and `eval_calc_errors.py` +
+`eval_calc_scores.py` (MSSD and MSPD with eval_bop19_pose's settings) on lmo_dev registered as "lmo". The
+script prints both sides' AR, the recalls per threshold and the per-estimate errors side by side;
+`--write-golden` stores bop_toolkit's figures in tests/runtime/golden/pose_conformance.json (what
+tests/runtime/test_pose_conformance.py checks).
 
-Usage: python benchmarks/pose_conformance.py [--work DIR] [--bop-toolkit DIR --bop-python PY [--write-golden]]
+Usage: python benchmarks/pose_conformance.py [--work DIR] [--runs synthetic,lmo_dev,lmo_rgbd]
+       [--bop-toolkit DIR --bop-python PY [--toolkit-commit SHA] [--write-golden]]
 """
 
 from __future__ import annotations
@@ -42,6 +46,8 @@ from cnos_runtime.pose_results import read_pose_results  # noqa: E402
 
 BOP_NAME, LMO_NAME = "ycbv", "lmo"  # BOP names the folders are registered under (15 mm VSD delta for ycbv)
 LMO = REPO.parent / "shared" / "data" / "real" / "lmo_dev"
+LM_EXAMPLE = LMO.parent / "lm_example"  # the real depth of LM-O dev's image 3
+RUNS = ("synthetic", "lmo_dev", "lmo_rgbd")
 LMO_SHIFT_MM = 10.0
 LMO_METHODS = ("cnosgt", "cnosshift10")  # the lmo_dev results: GT poses, GT poses shifted by LMO_SHIFT_MM
 GOLDEN = REPO / "tests" / "runtime" / "golden" / "pose_conformance.json"
@@ -123,75 +129,108 @@ def toolkit_commit(toolkit: Path) -> str | None:
     return done.stdout.strip() or None
 
 
+def prepare(work: Path, which: list[str]) -> list[dict]:
+    """The runs' datasets and results under WORK: {name, results, datasets, dataset (BOP name), types}."""
+    runs = []
+    if "synthetic" in which:
+        datasets = work / "synthetic"
+        pose_eval_dataset.write_dataset(datasets / BOP_NAME)
+        results = datasets / "results" / f"cnos_{BOP_NAME}-test.csv"
+        pose_eval_dataset.write_results(results, pose_eval_dataset.estimates(pose_eval_dataset.ground_truth()))
+        runs.append({"name": "synthetic", "results": results, "datasets": datasets, "dataset": BOP_NAME,
+                     "types": pose_eval.ERROR_TYPES})
+    if not LMO.is_dir() and ("lmo_dev" in which or "lmo_rgbd" in which):
+        print(f"{LMO} not found: lmo_dev and lmo_rgbd skipped")
+        return runs
+    if "lmo_dev" in which:
+        datasets = work / "lmo_dev"
+        datasets.mkdir(parents=True)
+        (datasets / LMO_NAME).symlink_to(LMO)
+        runs += [{"name": f"lmo_dev {path.name}", "results": path, "datasets": datasets, "dataset": LMO_NAME,
+                  "types": ("mssd", "mspd")} for path in lmo_results(datasets / "results")]
+    if "lmo_rgbd" in which:
+        datasets = work / "lmo_rgbd"
+        truth = pose_eval_dataset.write_rgbd_image(LMO, LM_EXAMPLE, datasets / LMO_NAME)
+        objects = sorted(bop_io.load_models_info(LMO / "models_eval" / "models_info.json"))
+        results = datasets / "results" / f"cnos_{LMO_NAME}-test.csv"
+        pose_eval_dataset.write_results(results, pose_eval_dataset.estimates(truth, objects=objects))
+        runs.append({"name": "lmo_rgbd", "results": results, "datasets": datasets, "dataset": LMO_NAME,
+                     "types": pose_eval.ERROR_TYPES})
+    return runs
+
+
+def toolkit_tasks(run: dict, eval_path: Path) -> list[dict]:
+    """eval_bop19_pose.py for the three errors; for MSSD and MSPD alone (no depth), eval_calc_errors.py and
+    eval_calc_scores.py with eval_bop19_pose.py's settings."""
+    results = run["results"]
+    if len(run["types"]) == 3:
+        return [{"script": "eval_bop19_pose", "argv": [
+            "--result_filenames", results.name, "--results_path", results.parent, "--eval_path", eval_path,
+            "--num_workers", 1, "--renderer_type", "vispy"]}]
+    tasks = []
+    for kind in run["types"]:
+        tasks.append({"script": "eval_calc_errors", "argv": [
+            "--n_top", -1, "--error_type", kind, "--result_filenames", results.name, "--max_sym_disc_step", 0.01,
+            "--skip_missing", 1, "--num_workers", 1, "--results_path", results.parent, "--eval_path", eval_path,
+            "--targets_filename", bop_io.TARGETS_FILE]})
+        tasks += [{"script": "eval_calc_scores", "argv": [
+            "--error_dir_paths", f"{results.stem}/error={kind}_ntop=-1", "--eval_path", eval_path,
+            "--targets_filename", bop_io.TARGETS_FILE, "--visib_gt_min", -1, f"--correct_th_{kind}", th]}
+            for th in THRESHOLDS[kind]]
+    return tasks
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--work", type=Path, default=REPO / ".bench" / "pose_conformance")
+    parser.add_argument("--runs", default=",".join(RUNS), help=f"comma-separated, of {', '.join(RUNS)}")
     parser.add_argument("--bop-toolkit", help="a thodan/bop_toolkit checkout")
     parser.add_argument("--bop-python", help="a Python with bop_toolkit's requirements (vispy, PyOpenGL, ...)")
     parser.add_argument("--toolkit-commit", help="the bop_toolkit commit, recorded with --write-golden "
                                                  "(default: the checkout's git HEAD)")
-    parser.add_argument("--write-golden", action="store_true", help=f"store bop_toolkit's figures in {GOLDEN}")
+    parser.add_argument("--write-golden", action="store_true",
+                        help=f"store bop_toolkit's figures of these runs in {GOLDEN} (others are kept)")
     args = parser.parse_args(argv)
+    which = args.runs.split(",")
     if bool(args.bop_toolkit) != bool(args.bop_python) or (args.write_golden and not args.bop_toolkit):
         parser.error("--bop-toolkit and --bop-python go together, and --write-golden needs them")
+    if set(which) - set(RUNS):
+        parser.error(f"unknown runs {sorted(set(which) - set(RUNS))} (choose from {', '.join(RUNS)})")
     work = args.work.resolve()
     shutil.rmtree(work, ignore_errors=True)
-    datasets, results_dir, lmo_datasets = work / "datasets", work / "results", work / "lmo_datasets"
-    root = datasets / BOP_NAME
-    pose_eval_dataset.write_dataset(root)
-    synthetic = results_dir / f"cnos_{BOP_NAME}-test.csv"
-    pose_eval_dataset.write_results(synthetic, pose_eval_dataset.estimates(pose_eval_dataset.ground_truth()))
-    runs = [("synthetic", synthetic, root, pose_eval.ERROR_TYPES)]
-    if LMO.is_dir():
-        lmo_datasets.mkdir(parents=True)
-        (lmo_datasets / LMO_NAME).symlink_to(LMO)
-        runs += [(f"lmo_dev {path.name}", path, lmo_datasets / LMO_NAME, ("mssd", "mspd"))
-                 for path in lmo_results(results_dir)]
-    else:
-        print(f"{LMO} not found: lmo_dev skipped")
+    runs = prepare(work, which)
 
     ours = {}
-    for name, results, dataset, _ in runs:
+    for run in runs:
         wall, cpu = time.perf_counter(), time.process_time()
-        ours[name] = pose_eval.evaluate_poses(results, dataset, progress=False)
-        print(f"cnos eval-pose {name}: AR " + ", ".join(
-            f"{key} {value:.4f}" for key, value in ours[name].to_json().items() if key.startswith("AR") and value)
+        ours[run["name"]] = report = pose_eval.evaluate_poses(run["results"], run["datasets"] / run["dataset"],
+                                                              progress=False)
+        print(f"cnos eval-pose {run['name']}: " + ", ".join(
+            f"{key} {value:.4f}" for key, value in report.to_json().items() if key.startswith("AR") and value)
             + f" ({time.perf_counter() - wall:.1f} s wall, {time.process_time() - cpu:.1f} CPU-s, load average "
-            f"{os.getloadavg()[0]:.1f})" + (f"; {ours[name].vsd_skipped}" if ours[name].vsd_skipped else ""))
+            f"{os.getloadavg()[0]:.1f})" + (f"; {report.vsd_skipped}" if report.vsd_skipped else ""))
     if not args.bop_toolkit:
         print("\nbop_toolkit part skipped (give --bop-toolkit DIR --bop-python PY to run it)")
         return
 
-    toolkit, eval_path = Path(args.bop_toolkit).resolve(), work / "eval"
-    wall = time.perf_counter()
-    run_side(args.bop_python, toolkit, datasets, BOP_NAME, [{"script": "eval_bop19_pose", "argv": [
-        "--result_filenames", synthetic.name, "--results_path", results_dir, "--eval_path", eval_path,
-        "--num_workers", 1, "--renderer_type", "vispy"]}], work / "side_synthetic.log")
-    print(f"\neval_bop19_pose.py on the synthetic dataset: {time.perf_counter() - wall:.0f} s wall "
-          f"(load average {os.getloadavg()[0]:.1f})")
-    tasks = []
-    for _, results, _, types in runs[1:]:
-        common = ["--results_path", results_dir, "--eval_path", eval_path, "--targets_filename",
-                  bop_io.TARGETS_FILE]
-        for kind in types:
-            tasks.append({"script": "eval_calc_errors", "argv": [
-                "--n_top", -1, "--error_type", kind, "--result_filenames", results.name, "--max_sym_disc_step",
-                0.01, "--skip_missing", 1, "--num_workers", 1, *common]})
-            tasks += [{"script": "eval_calc_scores", "argv": [
-                "--error_dir_paths", f"{results.stem}/error={kind}_ntop=-1", "--eval_path", eval_path,
-                "--targets_filename", bop_io.TARGETS_FILE, "--visib_gt_min", -1, f"--correct_th_{kind}", th]}
-                for th in THRESHOLDS[kind]]
-    if tasks:
-        run_side(args.bop_python, toolkit, lmo_datasets, LMO_NAME, tasks, work / "side_lmo.log")
-
-    golden = {"bop_toolkit_commit": args.toolkit_commit or toolkit_commit(toolkit)}
-    for name, results, dataset, types in runs:
-        eval_dir = eval_path / results.stem
-        golden[name] = compare(name, ours[name], their_recalls(eval_dir, types), our_errors(results, dataset, types),
-                               their_errors(eval_dir, types))
-    theirs = json.loads((eval_path / synthetic.stem / "scores_bop19.json").read_text())
-    golden["synthetic"]["average_time_per_image"] = theirs["bop19_average_time_per_image"]
-    print(f"eval_bop19_pose.py's scores_bop19.json: {theirs}")
+    toolkit = Path(args.bop_toolkit).resolve()
+    golden = json.loads(GOLDEN.read_text()) if GOLDEN.exists() else {}
+    golden["bop_toolkit_commit"] = args.toolkit_commit or toolkit_commit(toolkit)
+    for run in runs:
+        eval_path = run["datasets"] / "eval"
+        wall = time.perf_counter()
+        run_side(args.bop_python, toolkit, run["datasets"], run["dataset"], toolkit_tasks(run, eval_path),
+                 run["datasets"] / f"side_{run['results'].stem}.log")
+        print(f"\nbop_toolkit on {run['name']}: {time.perf_counter() - wall:.0f} s wall (load average "
+              f"{os.getloadavg()[0]:.1f})")
+        eval_dir = eval_path / run["results"].stem
+        golden[run["name"]] = compare(run["name"], ours[run["name"]], their_recalls(eval_dir, run["types"]),
+                                      our_errors(run["results"], run["datasets"] / run["dataset"], run["types"]),
+                                      their_errors(eval_dir, run["types"]))
+        if len(run["types"]) == 3:
+            theirs = json.loads((eval_dir / "scores_bop19.json").read_text())
+            golden[run["name"]]["average_time_per_image"] = theirs["bop19_average_time_per_image"]
+            print(f"eval_bop19_pose.py's scores_bop19.json: {theirs}")
     if args.write_golden:
         GOLDEN.write_text(json.dumps(golden, indent=1) + "\n")
         print(f"golden values written to {GOLDEN}")

@@ -172,9 +172,10 @@ def write_dataset(root: Path, seed: int = 18) -> dict:
     return truth
 
 
-def estimates(truth: dict, seed: int = 7) -> list[tuple[int, int, int, float, np.ndarray, np.ndarray, float]]:
+def estimates(truth: dict, seed: int = 7, objects=tuple(MODELS)) -> list[tuple]:
     """(scene_id, im_id, obj_id, score, R, t, time) rows; the perturbation of each GT instance cycles through
-    exact, translated, rotated, symmetric and far-away poses."""
+    exact, translated, rotated, symmetric (a 180-degree turn about z for objects other than MODELS') and
+    far-away poses. `objects`: the dataset's obj ids (an estimate names one absent from its image)."""
     rng = np.random.default_rng(seed)
     shifts = (0.0, 1.0, 3.0, 6.0, 10.0, 15.0, 25.0, 40.0, 60.0)
     angles = (1.0, 3.0, 6.0, 10.0, 15.0, 25.0, 40.0)
@@ -196,8 +197,8 @@ def estimates(truth: dict, seed: int = 7) -> list[tuple[int, int, int, float, np
                 rows.append((scene_id, im_id, obj_id, score, R @ rotation(rng.normal(size=3), angle / 2),
                              t + shift / 2 * direction, time))
             elif case == 3:  # a symmetry of the model (a 90-degree turn of the asymmetric box is an error)
-                turn = {1: rotation((0, 0, 1), 90.0), 2: rotation((0, 0, 1), 73.0) @ rotation((1, 0, 0), 180.0),
-                        3: rotation((0, 0, 1), 180.0)}[obj_id]
+                turn = {1: rotation((0, 0, 1), 90.0), 2: rotation((0, 0, 1), 73.0) @ rotation((1, 0, 0), 180.0)}.get(
+                    obj_id, rotation((0, 0, 1), 180.0))
                 rows.append((scene_id, im_id, obj_id, score, R @ turn, t + 0.5 * shift * direction, time))
             else:  # exact
                 rows.append((scene_id, im_id, obj_id, score, R, t, time))
@@ -207,7 +208,7 @@ def estimates(truth: dict, seed: int = 7) -> list[tuple[int, int, int, float, np
         # an estimate far from everything (in every other image it outranks the good ones), an object absent
         obj_id, R, t = instances[0]
         rows.append((scene_id, im_id, obj_id, 0.99 if index % 2 else 0.3, R, t + np.array([0.0, 0.0, 400.0]), time))
-        absent = ({1, 2, 3} - {o for o, _, _ in instances})
+        absent = set(objects) - {o for o, _, _ in instances}
         if absent:
             rows.append((scene_id, im_id, min(absent), 0.9, R, t, time))
     rows.append((1, 99, 1, 0.8, np.eye(3), np.array([0.0, 0.0, 500.0]), 2.0))  # no such target image
@@ -232,6 +233,27 @@ def write_gt_results(root: Path, path: Path, shift=(0.0, 0.0, 0.0), time: float 
             for im_id, instances in bop_io.load_scene_gt(layout.scene_gt_path(scene_id)).items()
             for gt in instances]
     return write_pose_results(path, rows)
+
+
+def write_rgbd_image(lmo_dev: Path, lm_example: Path, root: Path, scene_id: int = 2, im_id: int = 3) -> dict:
+    """A one-image BOP dataset at `root`: LM-O dev's image `im_id` (its GT, camera, targets; the models linked)
+    with the real depth image of lm_example (the same photo). Returns its ground truth (as ground_truth())."""
+    source, folder = lmo_dev / "test" / f"{scene_id:06d}", root / "test" / f"{scene_id:06d}"
+    for name in ("models", "models_eval"):
+        root.mkdir(parents=True, exist_ok=True)
+        (root / name).symlink_to((lmo_dev / name).resolve())
+    for name in ("rgb", "depth"):
+        (folder / name).mkdir(parents=True)
+    (folder / "rgb" / f"{im_id:06d}.png").symlink_to((source / "rgb" / f"{im_id:06d}.png").resolve())
+    (folder / "depth" / f"{im_id:06d}.png").symlink_to((lm_example / "depth.png").resolve())
+    for name in ("scene_camera", "scene_gt", "scene_gt_info"):
+        entries = json.loads((source / f"{name}.json").read_text())
+        (folder / f"{name}.json").write_text(json.dumps({str(im_id): entries[str(im_id)]}))
+    targets = [t for t in json.loads((lmo_dev / "test_targets_bop19.json").read_text())
+               if (t["scene_id"], t["im_id"]) == (scene_id, im_id)]
+    (root / "test_targets_bop19.json").write_text(json.dumps(targets))
+    gt = bop_io.load_scene_gt(folder / "scene_gt.json")[im_id]
+    return {(scene_id, im_id): [(g["obj_id"], g["cam_R_m2c"], g["cam_t_m2c"]) for g in gt]}
 
 
 def write_all(out: Path) -> tuple[Path, Path]:

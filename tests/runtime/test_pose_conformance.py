@@ -51,3 +51,16 @@ def test_lmo_dev_scores_as_bop_toolkit(shared_real, tmp_path, method, shift):
     for kind in ("mssd", "mspd"):
         np.testing.assert_allclose(ours["recalls"][kind], theirs["recalls"][kind], rtol=0, atol=1e-9)
         assert ours[f"AR_{kind.upper()}"] == pytest.approx(theirs[f"AR_{kind.upper()}"], abs=1e-9)
+
+
+def test_real_depth_image_scores_as_bop_toolkit(shared_real, tmp_path):
+    """LM-O dev's image 3 with its real Kinect depth (lm_example): VSD on a real scene, 8 objects."""
+    root = tmp_path / "lmo"
+    truth = ped.write_rgbd_image(shared_real / "lmo_dev", shared_real / "lm_example", root)
+    results = tmp_path / "cnos_lmo-test.csv"
+    ped.write_results(results, ped.estimates(truth, objects=(1, 5, 6, 8, 9, 10, 11, 12)))
+    ours, theirs = scores(results, root, tmp_path), GOLDEN["lmo_rgbd"]
+    for kind in ("mssd", "mspd"):
+        np.testing.assert_allclose(ours["recalls"][kind], theirs["recalls"][kind], rtol=0, atol=1e-9)
+    assert ours["AR_VSD"] == pytest.approx(theirs["AR_VSD"], abs=VSD_AR_TOLERANCE)
+    assert ours["AR"] == pytest.approx(theirs["AR"], abs=VSD_AR_TOLERANCE / 3)
