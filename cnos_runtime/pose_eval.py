@@ -21,7 +21,7 @@ the pixel centres of bop_toolkit's vispy renderer.
 
 from __future__ import annotations
 
-from collections import defaultdict
+from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -228,8 +228,8 @@ def depth_available(layout: bop_io.DatasetLayout, targets: dict) -> str | None:
     if len(missing) < len(paths):
         raise CnosError(f"{missing[0]}: file not found ({len(missing)} of the {len(paths)} target images lack "
                         "depth; VSD needs all of them)")
-    return (f"VSD not computed: the dataset has no depth images ({missing[0].parent} is missing); "
-            "it needs the test depth, MSSD and MSPD do not")
+    return (f"VSD not computed: the dataset has no depth images (none of its {len(paths)} target images has one, "
+            f"e.g. {missing[0]}); VSD needs the test depth, MSSD and MSPD do not")
 
 
 def estimate_errors(rows: list[PoseRow], layout: bop_io.DatasetLayout, targets: dict, models: dict[int, Model],
@@ -259,16 +259,17 @@ def estimate_errors(rows: list[PoseRow], layout: bop_io.DatasetLayout, targets: 
             image = ImageScene(layout, scene_id, im_id, scene, "vsd" in types)
             ground_truth[scene_id][im_id] = (image.gts, image.infos)
             results += image_errors(image, scene_id, im_id, im_targets, estimates, models, types, config,
-                                    vsd_delta, renderer, widths[scene_id])
+                                    vsd_delta, renderer)
             bar.update()
     bar.close()
     return results, ground_truth, widths
 
 
 def image_errors(image: ImageScene, scene_id: int, im_id: int, im_targets: dict, estimates: dict,
-                 models: dict[int, Model], types, config: PoseEvalConfig, vsd_delta: float, renderer,
-                 width: int) -> list[EstimateErrors]:
-    height = None if image.dist_test is None else image.dist_test.shape[0]
+                 models: dict[int, Model], types, config: PoseEvalConfig, vsd_delta: float,
+                 renderer) -> list[EstimateErrors]:
+    """The errors of the best inst_count estimates of each target object of one image."""
+    shape = None if image.dist_test is None else image.dist_test.shape  # VSD renders at the depth image's size
     gt_depth: dict[int, np.ndarray] = {}
     results = []
     for obj_id, target in im_targets.items():
@@ -287,9 +288,9 @@ def image_errors(image: ImageScene, scene_id: int, im_id: int, im_targets: dict,
                         errors["vsd"][gt_id] = [1.0] * len(config.vsd_taus)
                     else:
                         if est_depth is None:
-                            est_depth = renderer.render(obj_id, row.R, row.t, image.K, width, height)
+                            est_depth = renderer.render(obj_id, row.R, row.t, image.K, shape[1], shape[0])
                         if gt_id not in gt_depth:
-                            gt_depth[gt_id] = renderer.render(obj_id, R_g, t_g, image.K, width, height)
+                            gt_depth[gt_id] = renderer.render(obj_id, R_g, t_g, image.K, shape[1], shape[0])
                         errors["vsd"][gt_id] = pose_errors.vsd(est_depth, gt_depth[gt_id], image.dist_test, image.K,
                                                                vsd_delta, config.vsd_taus, model.diameter)
                 if "mssd" in types:
@@ -343,11 +344,11 @@ def score(estimates: list[EstimateErrors], ground_truth: dict, targets: dict, mo
         ranked[estimate.scene_id, estimate.im_id, estimate.obj_id].append(estimate)
     valid = {(scene_id, im_id): valid_instances(gts, infos, targets[scene_id][im_id], config.visib_gt_min)
              for scene_id, images in ground_truth.items() for im_id, (gts, infos) in images.items()}
-    instances = [(key, gt_id, gts[gt_id]["obj_id"]) for key, flags in valid.items()
-                 for gts in [ground_truth[key[0]][key[1]][0]] for gt_id, flag in enumerate(flags) if flag]
-    object_counts = defaultdict(int)
-    for _, _, obj_id in instances:
-        object_counts[obj_id] += 1
+    instances = []  # (image, gt_id, obj_id) of every valid instance
+    for (scene_id, im_id), flags in valid.items():
+        gts = ground_truth[scene_id][im_id][0]
+        instances += [((scene_id, im_id), gt_id, gts[gt_id]["obj_id"]) for gt_id, flag in enumerate(flags) if flag]
+    object_counts = Counter(obj_id for _, _, obj_id in instances)
     recalls: dict[str, list[float]] = {}
     per_object: dict[int, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     for error_type in types:
