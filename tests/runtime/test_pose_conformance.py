@@ -3,8 +3,10 @@ with thodan/bop_toolkit, commit in the golden file, run unchanged in a scratch v
 
 MSSD and MSPD involve no renderer: every recall equals bop_toolkit's. VSD renders depth: bop_toolkit with vispy
 (OpenGL rasterisation), the project with Open3D's ray caster at the same pixel centres. Their depths differ at
-silhouette edges, the per-estimate VSD errors by up to ~0.001 (docs/pose-eval.md); an error that close to a
-threshold moves one instance across it, 1/18 of one recall of the 100, so AR_VSD may differ by ~6e-4 here.
+silhouette edges, the per-estimate VSD errors by up to ~0.002 (docs/pose-eval.md); an error that close to a
+threshold moves one instance across it at one (tau, threshold) pair, 1/N of one recall of the 100 (N valid
+instances): AR_VSD may differ by 1 / (100 N) per such flip. Two flips are allowed (measured: 1 on the synthetic
+set, AR_VSD 5.6e-4 apart; none on the real depth image).
 """
 
 import json
@@ -20,7 +22,15 @@ import pose_eval_dataset as ped  # noqa: E402
 from cnos_runtime.cli import main  # noqa: E402
 
 GOLDEN = json.loads((Path(__file__).parent / "golden" / "pose_conformance.json").read_text())
-VSD_AR_TOLERANCE = 1e-3  # a renderer difference may flip an instance at a threshold (see the docstring)
+FLIPS = 2  # (instance, tau, threshold) triples a renderer difference may move across a threshold
+
+
+def assert_vsd_close(ours: dict, theirs: dict) -> None:
+    valid = ours["counts"]["valid_gt"]
+    assert ours["AR_VSD"] == pytest.approx(theirs["AR_VSD"], abs=FLIPS / (100 * valid) + 1e-12)
+    differences = np.abs(np.subtract(ours["recalls"]["vsd"], theirs["recalls"]["vsd"])) * valid
+    assert differences.max() <= FLIPS + 1e-9 and differences.sum() <= FLIPS + 1e-9
+    assert ours["AR"] == pytest.approx(theirs["AR"], abs=FLIPS / (300 * valid) + 1e-12)
 
 
 def scores(results: Path, dataset: Path, tmp_path: Path) -> dict:
@@ -35,10 +45,7 @@ def test_synthetic_dataset_scores_as_bop_toolkit(tmp_path):
     for kind in ("mssd", "mspd"):
         np.testing.assert_allclose(ours["recalls"][kind], theirs["recalls"][kind], rtol=0, atol=1e-9)
         assert ours[f"AR_{kind.upper()}"] == pytest.approx(theirs[f"AR_{kind.upper()}"], abs=1e-9)
-    assert ours["AR_VSD"] == pytest.approx(theirs["AR_VSD"], abs=VSD_AR_TOLERANCE)
-    flipped = np.abs(np.subtract(ours["recalls"]["vsd"], theirs["recalls"]["vsd"]))
-    assert flipped.max() <= 1 / ours["counts"]["valid_gt"] + 1e-9 and (flipped > 1e-9).sum() <= 3
-    assert ours["AR"] == pytest.approx(theirs["AR"], abs=VSD_AR_TOLERANCE / 3)
+    assert_vsd_close(ours, theirs)
     assert ours["average_time_per_image"] == pytest.approx(theirs["average_time_per_image"], abs=1e-12)
     assert 0.2 < ours["AR"] < 0.8  # the perturbations make a score that is neither 0 nor 1
 
@@ -62,5 +69,5 @@ def test_real_depth_image_scores_as_bop_toolkit(shared_real, tmp_path):
     ours, theirs = scores(results, root, tmp_path), GOLDEN["lmo_rgbd"]
     for kind in ("mssd", "mspd"):
         np.testing.assert_allclose(ours["recalls"][kind], theirs["recalls"][kind], rtol=0, atol=1e-9)
-    assert ours["AR_VSD"] == pytest.approx(theirs["AR_VSD"], abs=VSD_AR_TOLERANCE)
-    assert ours["AR"] == pytest.approx(theirs["AR"], abs=VSD_AR_TOLERANCE / 3)
+    assert_vsd_close(ours, theirs)
+    assert ours["average_time_per_image"] == pytest.approx(theirs["average_time_per_image"], abs=1e-12)
