@@ -4,12 +4,14 @@ Each task writes its object straight into the run's temporary pack folder (a sib
 same filesystem), in its own folder there, emptied first when Ray retries a task whose worker died. The driver
 alone writes the manifest and commits the pack in one step through the pack commit (swap.py) once every task
 has finished: readers never see half a pack, and a failed model leaves the previous pack as it was (or, with
-keep_going, is listed and left out). Progress comes back from the tasks, view by view, through a Ray queue.
+keep_going, is listed and left out). Progress comes back from the tasks, view by view, through a Ray queue,
+with each task's start: a model whose task started more than once is named in one line at the end (core/ray.py).
 """
 
 from __future__ import annotations
 
 import shutil
+from collections import Counter
 from collections.abc import Generator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -25,6 +27,7 @@ from .ray import (
     import_bpy_on_one_core,
     import_ray,
     ray_session,
+    retry_line,
 )
 from .steps import Progress, run_steps
 
@@ -38,7 +41,9 @@ class OnboardReport:
 
 
 def _onboard_object(model: Path, obj_id: int, tmp: Path, config: OnboardConfig, queue) -> tuple[dict, dict, dict]:
-    """Ray task: render one model into the temporary pack folder; returns (entry, models_info, header)."""
+    """Ray task: render one model into the temporary pack folder; returns (entry, models_info, header). It puts
+    (obj_id, 0, None) on the queue when it starts and (obj_id, views done, message) after each view."""
+    queue.put((obj_id, 0, None))
     import_bpy_on_one_core()
     from . import pack
     from .onboard import RenderSetup, render_object
@@ -116,7 +121,7 @@ def _onboard_ray_locked(models: list[Path], out_dir: Path, config: OnboardConfig
         yield Progress(0, total, f"onboarding {len(models)} model(s) into {out_dir} on {limit} Ray worker(s)")
         tmp = pack.start_temporary(out_dir, existing, set(ids))
         waiting = list(zip(models, ids, strict=True))
-        running, rendered, headers, failures, views = {}, {}, [], [], {}
+        running, rendered, headers, failures, views, starts = {}, {}, [], [], {}, Counter()
         try:
             while waiting or running:
                 while waiting and len(running) < limit:
@@ -125,8 +130,13 @@ def _onboard_ray_locked(models: list[Path], out_dir: Path, config: OnboardConfig
                     running[ref] = (model, obj_id)
                 finished, _ = ray.wait(list(running), num_returns=1, timeout=0.2)
                 for obj_id, count, message in queue.get_nowait_batch(queue.qsize()):
-                    views[obj_id] = count  # a retried task counts its views again from 1
-                    yield Progress(sum(views.values()), total, message)
+                    if message is None:
+                        starts[obj_id] += 1
+                        continue
+                    done = sum(views.values())
+                    views[obj_id] = max(count, views.get(obj_id, 0))  # a retried task counts its views again
+                    if sum(views.values()) > done:
+                        yield Progress(sum(views.values()), total, message)
                 for ref in finished:
                     model, obj_id = running.pop(ref)
                     try:
@@ -141,6 +151,10 @@ def _onboard_ray_locked(models: list[Path], out_dir: Path, config: OnboardConfig
                         continue
                     rendered[obj_id] = (entry, info)
                     headers.append(header)
+            if deaths := sum(starts.values()) - len(starts):
+                models_of = dict(zip(ids, models, strict=True))
+                retried = [str(models_of[obj_id]) for obj_id, count in starts.items() if count > 1]
+                yield Progress(sum(views.values()), total, retry_line(deaths, retried))
             if not rendered:
                 raise InputError(f"{out_dir}: no model could be onboarded ({failures[0][1]})")
             kinds = sorted({(header["created_by"]["blender"], header["render"]["device"]) for header in headers})

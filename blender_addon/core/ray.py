@@ -3,6 +3,11 @@ connecting to a runtime or cluster, and preparing a task's fresh worker process.
 
 A Blender renders one scene at a time, so every task holds one CPU (and one GPU with --device GPU), renders
 with one Cycles thread and runs in a worker process of its own (max_calls=1), which exits afterwards.
+
+A task whose worker dies is run again by Ray. Ray's own notes on that (the raylet's lines on the dead worker and
+the retried task) are not printed: each task reports its start through the run's progress queue, and the driver,
+counting the starts, says in one line which tasks were run again (retry_line). A worker that dies before its
+task starts has done nothing and is not reported.
 """
 
 from __future__ import annotations
@@ -22,10 +27,16 @@ ADDRESS_TIMEOUT = 5.0
 """Seconds a HOST:PORT address has to accept a connection."""
 TASK_RETRIES = 2
 """How often a task whose worker process died is run again before the run fails."""
+QUIET_DRIVER = {"RAY_DEDUP_LOGS": "1", "RAY_DEDUP_LOGS_SKIP_REGEX": "."}
+"""Environment that makes Ray's log deduplicator drop every line the raylet sends the driver (Ray reads it when
+it is imported; a variable already set is kept)."""
 
 
 def import_ray():
-    """The ray module, or InputError saying which extra to install."""
+    """The ray module, or InputError saying which extra to install; imported first here, it prints none of the
+    raylet's messages (QUIET_DRIVER)."""
+    for name, value in QUIET_DRIVER.items():
+        os.environ.setdefault(name, value)
     try:
         import ray
         import ray.util.queue  # progress from the tasks
@@ -88,6 +99,13 @@ def import_bpy_on_one_core() -> None:
         import bpy  # noqa: F401
     finally:
         os.sched_setaffinity(0, cores)
+
+
+def retry_line(deaths: int, tasks: list[str]) -> str:
+    """The line that says `deaths` (>= 1) Ray workers died and Ray ran their `tasks` (what each renders) again."""
+    if deaths == 1:
+        return f"a Ray worker died; Ray retried its task ({', '.join(tasks)})"
+    return f"{deaths} Ray workers died; Ray retried their tasks ({', '.join(tasks)})"
 
 
 def failure_reason(error: BaseException, source: Path) -> str:

@@ -1,12 +1,14 @@
 """Scene rendering on Ray (`cnos-render-scene --ray`): one task per contiguous chunk of images, each in a fresh
 worker process with its own bpy (core/ray.py). Each task renders its chunk into the run's temporary dataset
 folder; the driver writes the JSON files and commits the folder (core/swap.py). Progress comes back from the
-tasks, image by image, through a Ray queue. The scene modules import bpy, so they are imported inside the
+tasks, image by image, through a Ray queue, with each task's start: a chunk whose task started more than once is
+named in one line at the end (core/ray.py). The scene modules import bpy, so they are imported inside the
 functions: a task imports bpy only once it sees one core.
 """
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Generator
 from pathlib import Path
 
@@ -20,13 +22,16 @@ from ..core.ray import (
     import_bpy_on_one_core,
     import_ray,
     ray_session,
+    retry_line,
 )
 from ..core.steps import Progress
 
 
 def _render_images(spec, tmp: Path, dataset_name: str, start: int, stop: int, queue) -> tuple[dict, str]:
     """Ray task: render images start..stop-1 of the spec into the temporary dataset folder (the first task also
-    writes models/ and camera.json); returns their JSON records and the Blender version."""
+    writes models/ and camera.json); returns their JSON records and the Blender version. It puts (start, None) on
+    the queue when it starts and (im_id, message) after each image."""
+    queue.put((start, None))
     import_bpy_on_one_core()
     import bpy
 
@@ -48,6 +53,11 @@ def _render_images(spec, tmp: Path, dataset_name: str, start: int, stop: int, qu
         return writer.records(), bpy.app.version_string
     finally:
         remove_scene(built)
+
+
+def chunk_name(start: int, stop: int) -> str:
+    """Images start..stop-1 as the progress messages number them (from 1): `3-5`, or `3` alone."""
+    return f"{start + 1}-{stop}" if stop - start > 1 else f"{start + 1}"
 
 
 def render_scene_steps_ray(spec, out_dir, address: str = LOCAL,
@@ -84,19 +94,25 @@ def _render_scene_ray_locked(spec, out_dir: Path, total: int, address: str,
         queue = ray.util.queue.Queue(actor_options={"num_cpus": 0})
         tmp = swap.start_empty(out_dir)
         refs = [task.remote(spec, tmp, out_dir.name, start, stop, queue) for start, stop in bounds]
-        running, rendered = list(refs), set()
+        running, rendered, starts = list(refs), set(), Counter()
         try:
             yield Progress(0, total, f"{spec.name}: {total} images in {chunks} Ray task(s)")
             while running:
                 finished, running = ray.wait(running, num_returns=1, timeout=0.2)
                 for im_id, message in queue.get_nowait_batch(queue.qsize()):
-                    rendered.add(im_id)  # a retried chunk reports its images again: counted once
-                    yield Progress(len(rendered), total, message)
+                    if message is None:
+                        starts[im_id] += 1
+                    elif im_id not in rendered:  # a retried chunk reports its images again: counted once
+                        rendered.add(im_id)
+                        yield Progress(len(rendered), total, message)
                 for ref in finished:
                     try:
                         ray.get(ref)
                     except ray.exceptions.RayError as error:
                         raise InputError(failure_reason(error, Path(spec.path))) from None
+            if deaths := sum(starts.values()) - len(starts):
+                retried = ", ".join(chunk_name(start, stop) for start, stop in bounds if starts[start] > 1)
+                yield Progress(len(rendered), total, retry_line(deaths, [f"images {retried} of {total}"]))
             results = ray.get(refs)
             write_records(tmp, spec, [records for records, _ in results], render_info(spec, results[0][1]))
             swap.commit(tmp, out_dir)

@@ -6,11 +6,15 @@ all cores: poses, K, masks, depth, models and manifest must be identical, RGB wi
 
 import json
 import os
+import re
 import shutil
 import signal
 import socket
 import subprocess
 import sys
+import threading
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -87,8 +91,9 @@ def test_ray_pack_equals_the_serial_pack(local_ray, models, serial_pack, tmp_pat
     assert leftovers(report.pack) == []
 
 
-def task_pids(name: str) -> list[int]:
-    """This machine's Ray worker processes running the task `name` (Ray titles them ray::NAME)."""
+def task_pids(name: str, ancestor: int) -> list[int]:
+    """Ray worker processes running the task `name` (Ray titles them ray::NAME) that descend from the process
+    `ancestor` (the Ray runtime a `--ray` run started): other runs' workers on this machine are left alone."""
     pids = []
     for entry in Path("/proc").iterdir():
         try:
@@ -96,26 +101,83 @@ def task_pids(name: str) -> list[int]:
                 pids.append(int(entry.name))
         except OSError:
             continue
-    return pids
+    return [pid for pid in pids if ancestor in ancestors(pid)]
+
+
+def ancestors(pid: int) -> list[int]:
+    """The parent, grandparent, ... of a process (empty once it is gone)."""
+    chain = []
+    while pid > 1:
+        try:
+            pid = int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            break
+        chain.append(pid)
+    return chain
+
+
+def run_and_kill(command: list, kill: Callable[[int], bool], timeout: float = 900) -> tuple[int, str, str]:
+    """Run a CLI `command`, calling kill(pid) every 10 ms until it returns True (it kills workers descending from
+    the process `pid`); returns the exit status, stdout and stderr."""
+    process = subprocess.Popen([str(a) for a in command], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+    output = {}
+    reader = threading.Thread(target=lambda: output.update(zip(("out", "err"), process.communicate(), strict=True)))
+    reader.start()
+    deadline, killed = time.monotonic() + timeout, False
+    try:
+        while not killed and process.poll() is None and time.monotonic() < deadline:
+            killed = kill(process.pid)
+            time.sleep(0.01)
+        reader.join(timeout=max(1.0, deadline - time.monotonic()))
+    finally:
+        if process.poll() is None:
+            process.kill()
+        reader.join()
+    assert killed, f"no worker was killed mid-run: {output.get('err')}"
+    return process.returncode, output["out"], output["err"]
+
+
+def own_lines(stderr: str) -> list[str]:
+    """The lines of stderr but the progress bar's (tqdm redraws it with carriage returns)."""
+    return [line for line in re.split(r"[\r\n]", stderr) if line.strip() and not re.match(r"\s*\d+%\|", line)]
+
+
+def views_on_disk(tmp_path: Path) -> dict[str, int]:
+    """RGB views written so far per template folder of the run's temporary pack folder."""
+    counts = {}
+    for view in tmp_path.glob(".pack.partial-*/templates/*/rgb/*.png"):
+        counts[view.parent.parent.name] = counts.get(view.parent.parent.name, 0) + 1
+    return counts
 
 
 @pytest.mark.slow
-def test_a_killed_worker_is_retried_and_the_pack_still_equals_the_serial_pack(local_ray, models, serial_pack,
-                                                                              tmp_path):
+def test_a_killed_worker_is_retried_and_the_pack_still_equals_the_serial_pack(models, serial_pack, tmp_path):
     killed = []
 
-    def kill_one_worker(step):
-        if step.done >= 2 and not killed:  # a few views of some object are on disk
-            pids = task_pids("_onboard_object")
-            if pids:
+    def kill_one_worker(pid: int) -> bool:
+        views = views_on_disk(tmp_path)  # both running tasks have views on disk, neither is done
+        if len(views) == 2 and max(views.values()) < TINY.views:
+            pids = task_pids("_onboard_object", ancestor=pid)
+            if len(pids) == 2:
                 os.kill(pids[0], signal.SIGKILL)
-                killed.append(step.done)
+                killed.append(views)
+        return bool(killed)
 
-    steps = onboard_steps_ray([models / "box.stl", models / "cone.ply", models / "ball.glb"], tmp_path / "pack",
-                              TINY, obj_ids=[3, 5, 9], workers=2)
-    report = run_steps(steps, kill_one_worker)
-    assert killed and killed[0] < 36, "no worker was killed mid-run"
-    ray_files, serial_files = files(report.pack), files(serial_pack)
+    out = tmp_path / "pack"
+    returncode, stdout, stderr = run_and_kill(
+        [sys.executable, "-m", "blender_addon.cli", models / "box.stl", models / "cone.ply", models / "ball.glb",
+         "--out", out, "--views", TINY.views, "--samples", TINY.samples, "--resolution", TINY.resolution,
+         "--lighting", TINY.lighting, "--seed", TINY.seed, "--obj-ids", 3, 5, 9, "--ray", "--workers", 2],
+        kill_one_worker)
+    assert returncode == 0, stderr
+    # Ray's notes on the dead worker and its retried task may not show: the program's own lines only.
+    assert stdout.splitlines() == [str(out)]
+    first, retried = own_lines(stderr)
+    assert first == f"cnos-onboard: onboarding 3 model(s) into {out} on 2 Ray worker(s)"
+    assert retried in [f"cnos-onboard: a Ray worker died; Ray retried its task ({models / name})"
+                       for name in ("box.stl", "cone.ply")]  # the two first models render when one is killed
+    ray_files, serial_files = files(out), files(serial_pack)
     assert sorted(ray_files) == sorted(serial_files)
     for name, path in serial_files.items():
         if "/rgb/" not in name and not name.endswith("contact_sheet.png"):
@@ -250,22 +312,29 @@ def test_scene_rendered_on_ray_equals_the_serial_render(local_ray, scene_spec, s
 
 @pytest.mark.slow
 def test_killed_scene_workers_are_retried_and_the_dataset_still_equals_the_serial_render(
-        local_ray, scene_spec, serial_scene, tmp_path):
-    killed, seen = [], []
+        scene_spec, serial_scene, tmp_path):
+    # 5 images in chunks 0-1 and 2-4: both workers are killed once each chunk has an image on disk
+    def kill_the_workers(pid: int) -> bool:
+        images = {path.stem for path in tmp_path.glob(".tinyray.partial-*/*/*/rgb/*.png")}
+        if {"000000", "000002"} <= images and not images & {"000001", "000004"}:
+            pids = task_pids("_render_images", ancestor=pid)
+            if len(pids) == 2:
+                for worker in pids:
+                    os.kill(worker, signal.SIGKILL)
+                return True
+        return False
 
-    def kill_the_workers(step):  # both chunks, once an image is on disk: the one that reported renders it again
-        seen.append(step)
-        if step.done >= 1 and not killed:
-            pids = task_pids("_render_images")
-            for pid in pids:
-                os.kill(pid, signal.SIGKILL)
-            killed.append((step.done, len(pids)))
-
-    distributed = run_steps(render_scene_steps_ray(scene_spec, tmp_path / "tinyray", workers=2), kill_the_workers)
-    assert killed and killed[0][0] < 5 and killed[0][1] >= 1, "no worker was killed mid-run"
-    counts = [step.done for step in seen]
-    assert counts == sorted(counts) and counts.count(5) == 1  # each image counted once, retried or not
-    assert_same_dataset(distributed, serial_scene)
+    (tmp_path / "scene.toml").write_text(SCENE_SPEC)
+    out = tmp_path / "tinyray"
+    returncode, stdout, stderr = run_and_kill(
+        [sys.executable, "-m", "blender_addon.scenes.cli", tmp_path / "scene.toml", "--out", out, "--ray",
+         "--workers", 2], kill_the_workers)
+    assert returncode == 0, stderr
+    assert stdout.splitlines() == [f"{out} (test split, 5 images of tinyray)"]
+    assert own_lines(stderr) == [
+        "cnos-render-scene: tinyray: 5 images in 2 Ray task(s)",
+        "cnos-render-scene: 2 Ray workers died; Ray retried their tasks (images 1-2, 3-5 of 5)"]
+    assert_same_dataset(out, serial_scene)
 
 
 def test_render_scene_ray_without_the_extra_is_a_one_line_error(tmp_path):
