@@ -152,8 +152,7 @@ def _onboard_ray_locked(models: list[Path], out_dir: Path, config: OnboardConfig
                     rendered[obj_id] = (entry, info)
                     headers.append(header)
             if deaths := sum(starts.values()) - len(starts):
-                models_of = dict(zip(ids, models, strict=True))
-                retried = [str(models_of[obj_id]) for obj_id, count in starts.items() if count > 1]
+                retried = [str(model) for model, obj_id in zip(models, ids, strict=True) if starts[obj_id] > 1]
                 yield Progress(sum(views.values()), total, retry_line(deaths, retried))
             if not rendered:
                 raise InputError(f"{out_dir}: no model could be onboarded ({failures[0][1]})")

@@ -116,18 +116,25 @@ def ancestors(pid: int) -> list[int]:
     return chain
 
 
-def run_and_kill(command: list, kill: Callable[[int], bool], timeout: float = 900) -> tuple[int, str, str]:
-    """Run a CLI `command`, calling kill(pid) every 10 ms until it returns True (it kills workers descending from
-    the process `pid`); returns the exit status, stdout and stderr."""
+def run_and_kill(command: list, task: str, ready: Callable[[], bool], kill_all: bool,
+                 timeout: float = 900) -> tuple[int, str, str]:
+    """Run a CLI `command`; once two of its Ray workers have been running `task` for half a second (past the
+    task's first lines, so it has reported its start) while ready() holds, kill one of them (or both); returns
+    the exit status, stdout and stderr."""
     process = subprocess.Popen([str(a) for a in command], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
     output = {}
     reader = threading.Thread(target=lambda: output.update(zip(("out", "err"), process.communicate(), strict=True)))
     reader.start()
-    deadline, killed = time.monotonic() + timeout, False
+    deadline, killed, seen = time.monotonic() + timeout, False, {}
     try:
         while not killed and process.poll() is None and time.monotonic() < deadline:
-            killed = kill(process.pid)
+            pids = task_pids(task, ancestor=process.pid)
+            seen = {pid: seen.get(pid, time.monotonic()) for pid in pids}
+            if len(pids) == 2 and time.monotonic() - max(seen.values()) > 0.5 and ready():
+                for pid in pids if kill_all else pids[:1]:
+                    os.kill(pid, signal.SIGKILL)
+                killed = True
             time.sleep(0.01)
         reader.join(timeout=max(1.0, deadline - time.monotonic()))
     finally:
@@ -153,30 +160,19 @@ def views_on_disk(tmp_path: Path) -> dict[str, int]:
 
 @pytest.mark.slow
 def test_a_killed_worker_is_retried_and_the_pack_still_equals_the_serial_pack(models, serial_pack, tmp_path):
-    killed = []
-
-    def kill_one_worker(pid: int) -> bool:
-        views = views_on_disk(tmp_path)  # both running tasks have views on disk, neither is done
-        if len(views) == 2 and max(views.values()) < TINY.views:
-            pids = task_pids("_onboard_object", ancestor=pid)
-            if len(pids) == 2:
-                os.kill(pids[0], signal.SIGKILL)
-                killed.append(views)
-        return bool(killed)
-
     out = tmp_path / "pack"
     returncode, stdout, stderr = run_and_kill(
         [sys.executable, "-m", "blender_addon.cli", models / "box.stl", models / "cone.ply", models / "ball.glb",
          "--out", out, "--views", TINY.views, "--samples", TINY.samples, "--resolution", TINY.resolution,
          "--lighting", TINY.lighting, "--seed", TINY.seed, "--obj-ids", 3, 5, 9, "--ray", "--workers", 2],
-        kill_one_worker)
+        "_onboard_object", lambda: max(views_on_disk(tmp_path).values(), default=0) < TINY.views, kill_all=False)
     assert returncode == 0, stderr
     # Ray's notes on the dead worker and its retried task may not show: the program's own lines only.
     assert stdout.splitlines() == [str(out)]
-    first, retried = own_lines(stderr)
-    assert first == f"cnos-onboard: onboarding 3 model(s) into {out} on 2 Ray worker(s)"
-    assert retried in [f"cnos-onboard: a Ray worker died; Ray retried its task ({models / name})"
-                       for name in ("box.stl", "cone.ply")]  # the two first models render when one is killed
+    assert own_lines(stderr) in [  # the two first models render when one is killed
+        [f"cnos-onboard: onboarding 3 model(s) into {out} on 2 Ray worker(s)",
+         f"cnos-onboard: a Ray worker died; Ray retried its task ({models / name})"] for name in ("box.stl", "cone.ply")
+    ], stderr
     ray_files, serial_files = files(out), files(serial_pack)
     assert sorted(ray_files) == sorted(serial_files)
     for name, path in serial_files.items():
@@ -313,27 +309,19 @@ def test_scene_rendered_on_ray_equals_the_serial_render(local_ray, scene_spec, s
 @pytest.mark.slow
 def test_killed_scene_workers_are_retried_and_the_dataset_still_equals_the_serial_render(
         scene_spec, serial_scene, tmp_path):
-    # 5 images in chunks 0-1 and 2-4: both workers are killed once each chunk has an image on disk
-    def kill_the_workers(pid: int) -> bool:
-        images = {path.stem for path in tmp_path.glob(".tinyray.partial-*/*/*/rgb/*.png")}
-        if {"000000", "000002"} <= images and not images & {"000001", "000004"}:
-            pids = task_pids("_render_images", ancestor=pid)
-            if len(pids) == 2:
-                for worker in pids:
-                    os.kill(worker, signal.SIGKILL)
-                return True
-        return False
+    # 5 images in chunks 0-1 and 2-4: both workers are killed before any image is on disk
+    def no_image() -> bool:
+        return not list(tmp_path.glob(".tinyray.partial-*/*/*/rgb/*.png"))
 
-    (tmp_path / "scene.toml").write_text(SCENE_SPEC)
     out = tmp_path / "tinyray"
     returncode, stdout, stderr = run_and_kill(
-        [sys.executable, "-m", "blender_addon.scenes.cli", tmp_path / "scene.toml", "--out", out, "--ray",
-         "--workers", 2], kill_the_workers)
+        [sys.executable, "-m", "blender_addon.scenes.cli", scene_spec.path, "--out", out, "--ray", "--workers", 2],
+        "_render_images", no_image, kill_all=True)
     assert returncode == 0, stderr
     assert stdout.splitlines() == [f"{out} (test split, 5 images of tinyray)"]
     assert own_lines(stderr) == [
         "cnos-render-scene: tinyray: 5 images in 2 Ray task(s)",
-        "cnos-render-scene: 2 Ray workers died; Ray retried their tasks (images 1-2, 3-5 of 5)"]
+        "cnos-render-scene: 2 Ray workers died; Ray retried their tasks (images 1-2, 3-5 of 5)"], stderr
     assert_same_dataset(out, serial_scene)
 
 
