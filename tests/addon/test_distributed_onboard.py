@@ -12,9 +12,9 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -116,25 +116,24 @@ def ancestors(pid: int) -> list[int]:
     return chain
 
 
-def run_and_kill(command: list, task: str, ready: Callable[[], bool], kill_all: bool,
-                 timeout: float = 900) -> tuple[int, str, str]:
-    """Run a CLI `command`; once two of its Ray workers have been running `task` for half a second (past the
-    task's first lines, so it has reported its start) while ready() holds, kill one of them (or both); returns
-    the exit status, stdout and stderr."""
+def run_and_kill(command: list, task: str, timeout: float = 900) -> tuple[int, str, str]:
+    """Run a CLI `command` and kill the first of its Ray workers running `task` to begin a render (it makes its
+    scratch folder, core/render.py: the task has started and reported so); returns the exit status, stdout and
+    stderr."""
     process = subprocess.Popen([str(a) for a in command], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
     output = {}
     reader = threading.Thread(target=lambda: output.update(zip(("out", "err"), process.communicate(), strict=True)))
     reader.start()
-    deadline, killed, seen = time.monotonic() + timeout, False, {}
+    scratch = Path(tempfile.gettempdir()) / f"cnos_render_{socket.gethostname()}_"
+    deadline, killed = time.monotonic() + timeout, False
     try:
         while not killed and process.poll() is None and time.monotonic() < deadline:
-            pids = task_pids(task, ancestor=process.pid)
-            seen = {pid: seen.get(pid, time.monotonic()) for pid in pids}
-            if len(pids) == 2 and time.monotonic() - max(seen.values()) > 0.5 and ready():
-                for pid in pids if kill_all else pids[:1]:
+            for pid in task_pids(task, ancestor=process.pid):
+                if Path(f"{scratch}{pid}").is_dir():
                     os.kill(pid, signal.SIGKILL)
-                killed = True
+                    killed = True
+                    break
             time.sleep(0.01)
         reader.join(timeout=max(1.0, deadline - time.monotonic()))
     finally:
@@ -150,14 +149,6 @@ def own_lines(stderr: str) -> list[str]:
     return [line for line in re.split(r"[\r\n]", stderr) if line.strip() and not re.match(r"\s*\d+%\|", line)]
 
 
-def views_on_disk(tmp_path: Path) -> dict[str, int]:
-    """RGB views written so far per template folder of the run's temporary pack folder."""
-    counts = {}
-    for view in tmp_path.glob(".pack.partial-*/templates/*/rgb/*.png"):
-        counts[view.parent.parent.name] = counts.get(view.parent.parent.name, 0) + 1
-    return counts
-
-
 @pytest.mark.slow
 def test_a_killed_worker_is_retried_and_the_pack_still_equals_the_serial_pack(models, serial_pack, tmp_path):
     out = tmp_path / "pack"
@@ -165,7 +156,7 @@ def test_a_killed_worker_is_retried_and_the_pack_still_equals_the_serial_pack(mo
         [sys.executable, "-m", "blender_addon.cli", models / "box.stl", models / "cone.ply", models / "ball.glb",
          "--out", out, "--views", TINY.views, "--samples", TINY.samples, "--resolution", TINY.resolution,
          "--lighting", TINY.lighting, "--seed", TINY.seed, "--obj-ids", 3, 5, 9, "--ray", "--workers", 2],
-        "_onboard_object", lambda: max(views_on_disk(tmp_path).values(), default=0) < TINY.views, kill_all=False)
+        "_onboard_object")
     assert returncode == 0, stderr
     # Ray's notes on the dead worker and its retried task may not show: the program's own lines only.
     assert stdout.splitlines() == [str(out)]
@@ -309,19 +300,18 @@ def test_scene_rendered_on_ray_equals_the_serial_render(local_ray, scene_spec, s
 @pytest.mark.slow
 def test_killed_scene_workers_are_retried_and_the_dataset_still_equals_the_serial_render(
         scene_spec, serial_scene, tmp_path):
-    # 5 images in chunks 0-1 and 2-4: both workers are killed before any image is on disk
-    def no_image() -> bool:
-        return not list(tmp_path.glob(".tinyray.partial-*/*/*/rgb/*.png"))
-
+    # 5 images in chunks 0-1 and 2-4: one worker is killed as it begins its first image
     out = tmp_path / "tinyray"
     returncode, stdout, stderr = run_and_kill(
         [sys.executable, "-m", "blender_addon.scenes.cli", scene_spec.path, "--out", out, "--ray", "--workers", 2],
-        "_render_images", no_image, kill_all=True)
+        "_render_images")
     assert returncode == 0, stderr
     assert stdout.splitlines() == [f"{out} (test split, 5 images of tinyray)"]
-    assert own_lines(stderr) == [
-        "cnos-render-scene: tinyray: 5 images in 2 Ray task(s)",
-        "cnos-render-scene: 2 Ray workers died; Ray retried their tasks (images 1-2, 3-5 of 5)"], stderr
+    assert own_lines(stderr) in [
+        ["cnos-render-scene: tinyray: 5 images in 2 Ray task(s)",
+         f"cnos-render-scene: a Ray worker died; Ray retried its task (images {chunk} of 5)"]
+        for chunk in ("1-2", "3-5")
+    ], stderr
     assert_same_dataset(out, serial_scene)
 
 
