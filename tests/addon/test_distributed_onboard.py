@@ -15,6 +15,8 @@ import sys
 import tempfile
 import threading
 import time
+from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -116,31 +118,31 @@ def ancestors(pid: int) -> list[int]:
     return chain
 
 
-def run_and_kill(command: list, task: str, timeout: float = 900) -> tuple[int, str, str]:
-    """Run a CLI `command` and kill the first of its Ray workers running `task` to begin a render (it makes its
-    scratch folder, core/render.py: the task has started and reported so); returns the exit status, stdout and
-    stderr."""
+def run_and_kill(command: list, task: str, victim: Callable[[list[int]], int | None],
+                 timeout: float = 900) -> tuple[int, str, str]:
+    """Run a CLI `command`; kill the worker that victim(rendering) names, given those of its Ray workers running
+    `task` that render (each makes its scratch folder when it begins, core/render.py); returns the exit status,
+    stdout and stderr."""
     process = subprocess.Popen([str(a) for a in command], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
     output = {}
     reader = threading.Thread(target=lambda: output.update(zip(("out", "err"), process.communicate(), strict=True)))
     reader.start()
     scratch = Path(tempfile.gettempdir()) / f"cnos_render_{socket.gethostname()}_"
-    deadline, killed = time.monotonic() + timeout, False
+    deadline, killed = time.monotonic() + timeout, None
     try:
-        while not killed and process.poll() is None and time.monotonic() < deadline:
-            for pid in task_pids(task, ancestor=process.pid):
-                if Path(f"{scratch}{pid}").is_dir():
-                    os.kill(pid, signal.SIGKILL)
-                    killed = True
-                    break
+        while killed is None and process.poll() is None and time.monotonic() < deadline:
+            rendering = [pid for pid in task_pids(task, ancestor=process.pid) if Path(f"{scratch}{pid}").is_dir()]
+            killed = victim(rendering)
+            if killed is not None:
+                os.kill(killed, signal.SIGKILL)
             time.sleep(0.01)
         reader.join(timeout=max(1.0, deadline - time.monotonic()))
     finally:
         if process.poll() is None:
             process.kill()
         reader.join()
-    assert killed, f"no worker was killed mid-run: {output.get('err')}"
+    assert killed is not None, f"no worker was killed mid-run: {output.get('err')}"
     return process.returncode, output["out"], output["err"]
 
 
@@ -151,19 +153,30 @@ def own_lines(stderr: str) -> list[str]:
 
 @pytest.mark.slow
 def test_a_killed_worker_is_retried_and_the_pack_still_equals_the_serial_pack(models, serial_pack, tmp_path):
+    names = {3: "box.stl", 5: "cone.ply", 9: "ball.glb"}
+    killed = []
+
+    def victim(rendering: list[int]) -> int | None:
+        """The one worker rendering, once the one unfinished object with views on disk has a few: its object."""
+        views = Counter(path.parent.parent.name for path in tmp_path.glob(".pack.partial-*/templates/*/rgb/*.png"))
+        unfinished = [int(folder) for folder, count in views.items() if 2 <= count < TINY.views]
+        if len(rendering) == 1 and len(unfinished) == 1:
+            killed.append(names[unfinished[0]])
+            return rendering[0]
+        return None
+
     out = tmp_path / "pack"
     returncode, stdout, stderr = run_and_kill(
-        [sys.executable, "-m", "blender_addon.cli", models / "box.stl", models / "cone.ply", models / "ball.glb",
+        [sys.executable, "-m", "blender_addon.cli", *(models / name for name in names.values()),
          "--out", out, "--views", TINY.views, "--samples", TINY.samples, "--resolution", TINY.resolution,
-         "--lighting", TINY.lighting, "--seed", TINY.seed, "--obj-ids", 3, 5, 9, "--ray", "--workers", 2],
-        "_onboard_object")
+         "--lighting", TINY.lighting, "--seed", TINY.seed, "--obj-ids", *names, "--ray", "--workers", 2],
+        "_onboard_object", victim)
     assert returncode == 0, stderr
     # Ray's notes on the dead worker and its retried task may not show: the program's own lines only.
     assert stdout.splitlines() == [str(out)]
-    assert own_lines(stderr) in [  # the two first models render when one is killed
-        [f"cnos-onboard: onboarding 3 model(s) into {out} on 2 Ray worker(s)",
-         f"cnos-onboard: a Ray worker died; Ray retried its task ({models / name})"] for name in ("box.stl", "cone.ply")
-    ], stderr
+    assert own_lines(stderr) == [
+        f"cnos-onboard: onboarding 3 model(s) into {out} on 2 Ray worker(s)",
+        f"cnos-onboard: a Ray worker died; Ray retried its task ({models / killed[0]})"], stderr
     ray_files, serial_files = files(out), files(serial_pack)
     assert sorted(ray_files) == sorted(serial_files)
     for name, path in serial_files.items():
@@ -300,18 +313,26 @@ def test_scene_rendered_on_ray_equals_the_serial_render(local_ray, scene_spec, s
 @pytest.mark.slow
 def test_killed_scene_workers_are_retried_and_the_dataset_still_equals_the_serial_render(
         scene_spec, serial_scene, tmp_path):
-    # 5 images in chunks 0-1 and 2-4: one worker is killed as it begins its first image
+    chunks, killed = [(0, 2), (2, 5)], []  # 5 images in two chunks
+
+    def victim(rendering: list[int]) -> int | None:
+        """The one worker rendering, once the one unfinished chunk has an image on disk: its chunk's."""
+        images = {int(path.stem) for path in tmp_path.glob(".tinyray.partial-*/*/*/rgb/*.png")}
+        unfinished = [(a, b) for a, b in chunks if images & set(range(a, b)) and not set(range(a, b)) <= images]
+        if len(rendering) == 1 and len(unfinished) == 1:
+            killed.append(f"{unfinished[0][0] + 1}-{unfinished[0][1]}")
+            return rendering[0]
+        return None
+
     out = tmp_path / "tinyray"
     returncode, stdout, stderr = run_and_kill(
         [sys.executable, "-m", "blender_addon.scenes.cli", scene_spec.path, "--out", out, "--ray", "--workers", 2],
-        "_render_images")
+        "_render_images", victim)
     assert returncode == 0, stderr
     assert stdout.splitlines() == [f"{out} (test split, 5 images of tinyray)"]
-    assert own_lines(stderr) in [
-        ["cnos-render-scene: tinyray: 5 images in 2 Ray task(s)",
-         f"cnos-render-scene: a Ray worker died; Ray retried its task (images {chunk} of 5)"]
-        for chunk in ("1-2", "3-5")
-    ], stderr
+    assert own_lines(stderr) == [
+        "cnos-render-scene: tinyray: 5 images in 2 Ray task(s)",
+        f"cnos-render-scene: a Ray worker died; Ray retried its task (images {killed[0]} of 5)"], stderr
     assert_same_dataset(out, serial_scene)
 
 
