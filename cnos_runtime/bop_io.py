@@ -267,6 +267,9 @@ class DatasetLayout:
     def scene_gt_info_path(self, scene_id: int) -> Path:
         return self.scene_dir(scene_id) / f"{self._suffixed('scene_gt_info')}.json"
 
+    def scene_gt_coco_path(self, scene_id: int) -> Path:
+        return self.scene_dir(scene_id) / f"{self._suffixed('scene_gt_coco')}.json"
+
     def image_path(self, scene_id: int, im_id: int) -> Path:
         """The colour (`rgb/`) or grey-level (`gray/`) image, in any BOP extension; CnosError if none exists."""
         scene_dir = self.scene_dir(scene_id)

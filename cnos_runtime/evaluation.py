@@ -1,7 +1,8 @@
 """COCO AP of BOP 2D segmentation/detection results, computed as bop_toolkit's `eval_bop22_coco.py`.
 
-- GT per target image from `mask_visib` (area = visible pixels); bbox = box of the amodal `mask`;
-  GT with `visib_fract < 0.1` carries `ignore` (a detection on it is neither a hit nor a false positive).
+- GT per target image as calc_gt_coco builds it (ground_truth.py): from `scene_gt_coco.json`, else the masks
+  (area = visible pixels, bbox = box of the amodal `mask`), else, for `bbox` only, `scene_gt_info.json`; GT
+  with `visib_fract < 0.1` carries `ignore` (a detection on it is neither a hit nor a false positive).
 - Stock pycocotools overwrites `ignore` with `iscrowd` in `COCOeval._prepare`; bop_toolkit evaluates with a
   fork that keeps it. `BopCOCOeval` is that fix as a subclass.
 - Only images listed in the targets file (BOP-19 or BOP-24 kind) are evaluated, in bop_toolkit's order
@@ -17,19 +18,18 @@ from __future__ import annotations
 import contextlib
 import copy
 import io
-from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from PIL import Image
 from pycocotools import mask as mask_utils
 from pycocotools.coco import COCO
 from pycocotools.cocoeval import COCOeval
 
 from . import bop_io
 from .errors import CnosError
+from .ground_truth import build_ground_truth
 
 STAT_NAMES = ("AP", "AP50", "AP75", "AP_small", "AP_medium", "AP_large",
               "AR1", "AR10", "AR100", "AR_small", "AR_medium", "AR_large")
@@ -75,57 +75,6 @@ class BopCOCOeval(COCOeval):
         for gts in self._gts.values():
             for gt in gts:
                 gt["ignore"] = self._gt_ignore[gt["id"]]
-
-
-def _rle(mask: np.ndarray) -> dict:
-    return mask_utils.encode(np.asfortranarray(mask.astype(np.uint8)))
-
-
-def build_ground_truth(layout: bop_io.DatasetLayout, targets: list[dict], obj_ids: list[int],
-                       config: EvaluationConfig = EvaluationConfig()) -> tuple[dict, dict[tuple[int, int], int]]:
-    """COCO GT dict for the target images and the map (scene_id, im_id) -> COCO image id."""
-    images, annotations = [], []
-    image_ids: dict[tuple[int, int], int] = {}
-    by_scene: dict[int, set[int]] = defaultdict(set)  # scenes in order of first appearance, as bop_toolkit
-    for target in targets:
-        by_scene[target["scene_id"]].add(target["im_id"])
-    for scene_id, scene_im_ids in by_scene.items():
-        im_ids = sorted(scene_im_ids)
-        scene_gt = bop_io.load_scene_gt(layout.scene_gt_path(scene_id))
-        scene_gt_info = bop_io.load_scene_gt_info(layout.scene_gt_info_path(scene_id))
-        for im_id in im_ids:
-            if im_id not in scene_gt or im_id not in scene_gt_info:
-                missing = (layout.scene_gt_path(scene_id) if im_id not in scene_gt
-                           else layout.scene_gt_info_path(scene_id))
-                raise CnosError(f"{missing}: no entry for target image {im_id}")
-            image_id = len(images)
-            image_ids[scene_id, im_id] = image_id
-            if len(scene_gt[im_id]) != len(scene_gt_info[im_id]):
-                raise CnosError(f"{layout.scene_gt_info_path(scene_id)}: image {im_id} has "
-                                f"{len(scene_gt_info[im_id])} entries, scene_gt.json has {len(scene_gt[im_id])}")
-            height = width = None
-            for gt_id, (gt, info) in enumerate(zip(scene_gt[im_id], scene_gt_info[im_id], strict=True)):
-                visible = bop_io.read_mask(layout.mask_visib_path(scene_id, im_id, gt_id))
-                amodal = bop_io.read_mask(layout.mask_path(scene_id, im_id, gt_id))
-                height, width = visible.shape
-                if not visible.any() or not amodal.any():  # bop_toolkit skips empty masks
-                    continue
-                annotations.append({
-                    "id": len(annotations) + 1, "image_id": image_id, "category_id": gt["obj_id"],
-                    "iscrowd": 0, "area": int(visible.sum()), "segmentation": _rle(visible),
-                    "bbox": [float(v) for v in mask_utils.toBbox(_rle(amodal))],
-                    "ignore": int(info["visib_fract"] < config.min_visib_fract),
-                })
-            if height is None:  # an image without instances: take its size from the colour image
-                height, width = _image_size(layout.image_path(scene_id, im_id))
-            images.append({"id": image_id, "width": int(width), "height": int(height)})
-    categories = [{"id": obj_id, "name": str(obj_id)} for obj_id in obj_ids]
-    return {"images": images, "annotations": annotations, "categories": categories}, image_ids
-
-
-def _image_size(path: Path) -> tuple[int, int]:
-    with Image.open(path) as image:
-        return image.height, image.width
 
 
 def check_results(results: Any, source: str | Path, known_obj_ids: set[int], ann_type: str = "segm",
@@ -249,7 +198,7 @@ def evaluate(results_path: str | Path, dataset_root: str | Path, split: str = "t
     layout = bop_io.DatasetLayout(dataset_root, split, config.sensor)
     obj_ids = sorted(bop_io.load_models_info(layout.models_info_path))
     targets = bop_io.load_targets(layout.targets_path(config.targets_filename))
-    coco_gt_dict, image_ids = build_ground_truth(layout, targets, obj_ids, config)
+    coco_gt_dict, image_ids = build_ground_truth(layout, targets, obj_ids, config.ann_type, config.min_visib_fract)
     images = coco_gt_dict["images"]
     sizes = {key: (images[i]["height"], images[i]["width"]) for key, i in image_ids.items()}
     results = bop_io.load_json(results_path)
