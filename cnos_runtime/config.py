@@ -171,7 +171,8 @@ class ClassicalConfig:
     dedupe_iou: float = 0.85
 
 
-SCORINGS = ("cnos", "sam6d")
+SCORINGS = ("cnos", "sam6d", "sam6d+")  # sam6d+: SAM-6D's scores with the project's choices (Sam6dConfig.exact)
+SCORERS = ("cnos", "sam6d")
 
 
 @dataclass(frozen=True)
@@ -180,13 +181,17 @@ class Sam6dConfig:
 
     semantic_threshold: proposals whose semantic score (CNOS's, aggregated as `MatchingConfig`) is not above
         this are dropped before the other scores (SAM-6D's `confidence_thresh` 0.2; cnos uses 0.15).
-    patch_coverage: a patch is valid when its mask covers at least this share of it (`validpatch_thresh`).
+    patch_coverage: a patch is valid when its mask covers more than this share of it (`validpatch_thresh`;
+        at least this share when not `exact`).
     visible_threshold: a template patch counts as visible when its best match is above this (`visible_thred`).
+    exact: SAM-6D's own numbers (`--scoring sam6d`); False: the project's choices (`--scoring sam6d+`), listed
+        in scoring/scores.py. Both keep one SAM-6D bug fixed (see there).
     """
 
     semantic_threshold: float = 0.2
     patch_coverage: float = 0.5
     visible_threshold: float = 0.5
+    exact: bool = True
 
     def __post_init__(self) -> None:
         for name in ("semantic_threshold", "patch_coverage", "visible_threshold"):
@@ -251,7 +256,8 @@ class SegmenterConfig:
     (bounded memory), matching, then scoring. The crops follow the bank's PreprocessConfig, so none is set here.
 
     scoring: "cnos" (the semantic score, thresholded by `matching.threshold`) or "sam6d" (SAM-6D's scores,
-        see `Sam6dConfig`; its semantic threshold replaces `matching.threshold`).
+        see `Sam6dConfig`, exact or with the project's choices; its semantic threshold replaces
+        `matching.threshold`).
     """
 
     matching: MatchingConfig = MatchingConfig()
@@ -261,16 +267,18 @@ class SegmenterConfig:
     sam6d: Sam6dConfig = Sam6dConfig()
 
     def __post_init__(self) -> None:
-        if self.scoring not in SCORINGS:
-            raise CnosError(f"SegmenterConfig.scoring must be one of {SCORINGS}, got {self.scoring!r}")
+        if self.scoring not in SCORERS:
+            raise CnosError(f"SegmenterConfig.scoring must be one of {SCORERS}, got {self.scoring!r}")
 
 
 def segmenter_config(scoring: str = "cnos", threshold: float | None = None, aggregation: str = "mean_top_k",
                      max_detections: int = 100) -> SegmenterConfig:
     """The SegmenterConfig of the CLI options; `threshold` is the semantic threshold of the scoring chosen
-    (None: 0.15 for cnos, 0.2 for sam6d)."""
-    if scoring == "sam6d":
-        sam6d = Sam6dConfig() if threshold is None else Sam6dConfig(semantic_threshold=threshold)
+    (None: 0.15 for cnos, 0.2 for sam6d and sam6d+); "sam6d+" is "sam6d" with `Sam6dConfig(exact=False)`."""
+    if scoring in ("sam6d", "sam6d+"):
+        exact = scoring == "sam6d"
+        sam6d = Sam6dConfig(exact=exact) if threshold is None else Sam6dConfig(semantic_threshold=threshold,
+                                                                                exact=exact)
         return SegmenterConfig(matching=MatchingConfig(aggregation=aggregation, max_detections=max_detections),
                                scoring="sam6d", sam6d=sam6d)
     threshold = MatchingConfig().threshold if threshold is None else threshold

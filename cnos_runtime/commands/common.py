@@ -41,9 +41,11 @@ def add_segmenter_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--descriptor-weights", help="descriptor checkpoint (default: the cache)")
     parser.add_argument("--scoring", choices=SCORINGS, default="cnos",
                         help="cnos: the semantic score (default); sam6d: SAM-6D's semantic, appearance and "
-                             "geometric scores")
+                             "geometric scores, as SAM-6D computes them; sam6d+: the same scores with the "
+                             "project's choices (patches valid from half covered, appearance and visible ratio "
+                             "over valid patches only, exclusive boxes, the model placed by its visible side)")
     parser.add_argument("--threshold", type=float,
-                        help=f"confidence threshold (default {defaults.threshold}; with sam6d the semantic "
+                        help=f"confidence threshold (default {defaults.threshold}; with sam6d(+) the semantic "
                              f"threshold, default {Sam6dConfig().semantic_threshold})")
     parser.add_argument("--max-dets", type=int, default=defaults.max_detections, help="detections kept per image")
     parser.add_argument("--aggregation", choices=AGGREGATIONS, default=defaults.aggregation)

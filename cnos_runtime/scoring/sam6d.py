@@ -3,7 +3,10 @@
 The flow of SAM-6D's `Instance_Segmentation_Model/model/detector.py` (`test_step`): the semantic score with
 its threshold, the best template of the predicted object, the appearance score and visible ratio against
 that template's patches (`compute_appearance_score`, `compute_geometric_score`), the geometric score from
-depth (`project_template_to_image`), the final score, then per-object NMS. Proposals are described
+depth (`project_template_to_image`), the final score, then per-object NMS on SAM's last-pixel-inclusive boxes
+(`Detections.apply_nms_per_object_id`; with `exact=False` the boxes of the bank's geometry, as the `cnos`
+scoring's NMS). `Sam6dConfig.exact` picks SAM-6D's numbers or the project's choices (scores.py says which
+differ). Proposals are described
 `proposal_chunk` at a time and their patch descriptors are dropped once scored, so memory stays bounded;
 only the chosen templates' patches are read from the bank.
 """
@@ -19,7 +22,7 @@ import torch.nn.functional as F
 
 from ..descriptors.base import synchronize
 from ..matching import best_per_object, object_scores
-from ..preprocess import crop_masks, crop_proposals
+from ..preprocess import crop_masks, crop_proposals, geometry_boxes
 from ..proposals import Proposals
 from .scores import (
     FORMULA_RGB,
@@ -27,7 +30,10 @@ from .scores import (
     appearance_scores,
     final_scores,
     geometric_scores,
+    inclusive_boxes,
     patch_coverage,
+    sam6d_geometric_scores,
+    valid_patches,
     visible_ratios,
 )
 
@@ -56,7 +62,9 @@ class Sam6dScorer:
         bank.check_sam6d(str(bank.path) if bank.path is not None else "the bank")
         self.bank, self.descriptor, self.config = bank, descriptor, config
         self.templates = F.normalize(bank.descriptors.float(), dim=-1).to(descriptor.device)
-        self.template_valid = bank.patch_coverage.float() >= config.sam6d.patch_coverage  # [O, V, P]
+        self.exact = config.sam6d.exact
+        self.template_valid = valid_patches(bank.patch_coverage.float(), config.sam6d.patch_coverage,
+                                            self.exact)  # [O, V, P]
 
     def _chunk(self, image: np.ndarray, masks: torch.Tensor, preprocess):
         """One chunk's selected proposals (local index), objects, best views, semantic, appearance, visible."""
@@ -72,12 +80,14 @@ class Sam6dScorer:
         per_view = torch.einsum("nc,nvc->nv", descriptors[selected], self.templates[obj_index])
         view_index = per_view.argmax(dim=1)
         query_masks = crop_masks(masks[selected.cpu()].numpy(), preprocess.size, preprocess.geometry, proposals=True)
-        query_valid = patch_coverage(query_masks, self.descriptor.patch_size).to(device) >= config.sam6d.patch_coverage
+        query_valid = valid_patches(patch_coverage(query_masks, self.descriptor.patch_size).to(device),
+                                    config.sam6d.patch_coverage, self.exact)
         template = self.bank.read_patches(obj_index, view_index).to(device)
         template_valid = self.template_valid[obj_index.cpu(), view_index.cpu()].to(device)
         query = patches[selected]
-        appearance = appearance_scores(query, query_valid, template, template_valid)
-        visible = visible_ratios(query, query_valid, template, template_valid, config.sam6d.visible_threshold)
+        appearance = appearance_scores(query, query_valid, template, template_valid, self.exact)
+        visible = visible_ratios(query, query_valid, template, template_valid, config.sam6d.visible_threshold,
+                                 self.exact)
         synchronize(device)
         return ([selected.cpu(), obj_index.cpu(), view_index.cpu(), semantic[selected].cpu(), appearance.cpu(),
                  visible.cpu()], described - start, time.perf_counter() - described)
@@ -101,14 +111,15 @@ class Sam6dScorer:
             geometric = torch.zeros_like(semantic)
             has_depth = torch.zeros(len(semantic), dtype=torch.bool)
             if depth is not None and len(selected):
-                geometric, has_depth = geometric_scores(
+                geometric, has_depth = (sam6d_geometric_scores if self.exact else geometric_scores)(
                     self.bank.model_points[obj_index], self.bank.rotations[obj_index, view_index],
                     proposals.masks[selected], proposals.boxes[selected], torch.from_numpy(depth),
                     torch.from_numpy(np.asarray(K, dtype=np.float64)))
             score = torch.where(has_depth, final_scores(semantic, appearance, geometric, visible),
                                 final_scores(semantic, appearance))
-            kept = best_per_object(torch.arange(len(selected)), score, obj_index, proposals.boxes[selected],
-                                   self.config.matching)
+            boxes = proposals.boxes[selected]
+            nms_boxes = inclusive_boxes(boxes) if self.exact else geometry_boxes(boxes, preprocess.geometry)
+            kept = best_per_object(torch.arange(len(selected)), score, obj_index, nms_boxes, self.config.matching)
             matching += time.perf_counter() - start
         return Sam6dResult(
             proposal_index=selected[kept], obj_index=obj_index[kept], score=score[kept].float(),

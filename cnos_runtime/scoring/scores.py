@@ -1,11 +1,26 @@
 """SAM-6D's appearance, visible-ratio and geometric scores on tensors, and the final score that combines them.
 
-After SAM-6D's ISM (JiehongLin/SAM-6D, `SAM-6D/Instance_Segmentation_Model/`): `model/loss.py`
+After SAM-6D's ISM (JiehongLin/SAM-6D @1c2543b, `SAM-6D/Instance_Segmentation_Model/`): `model/loss.py`
 (`MaskedPatch_MatrixSimilarity.compute_straight` and `compute_visible_ratio`), `model/dinov2.py`
-(`compute_masked_patch_feature`: a patch is valid by its mask coverage), `model/detector.py`
-(`project_template_to_image`, `compute_geometric_score`, the final score) and `utils/trimesh_utils.py`
-(`depth_image_to_pointcloud_translate_torch`). Written anew: validity is explicit (SAM-6D zeroes invalid
-patch vectors and counts non-zeros), and the box IoU is computed per pair.
+(`compute_cls_and_patch_features`: a patch is valid by its mask coverage, invalid patch vectors are zero),
+`model/detector.py` (`project_template_to_image`, `compute_geometric_score`, the final score),
+`utils/bbox_utils.py` (`compute_iou`) and `utils/trimesh_utils.py` (`depth_image_to_pointcloud_translate_torch`).
+
+Each score comes two ways. `exact=True` (`--scoring sam6d`) gives SAM-6D's numbers: a patch is valid when its
+mask covers more than half of it; the appearance takes each proposal patch's best cosine over all template
+patches, the zeroed invalid ones included (so it is floored at 0 where the template has any), divided by the
+proposal's non-zero patches + 1e-6; the visible ratio divides the template patches matched above the
+threshold by those whose best cosine is not zero (+ 1e-6); the geometric box is the model points rotated,
+their origin put at the depth mean, projected, truncated to integers and clamped to [0, W - 1] x [0, H - 1],
+its IoU with the proposal's last-pixel-inclusive box computed as SAM-6D does, without + 1. One SAM-6D bug is
+kept fixed: its IoU is 0 for every proposal of the image as soon as one pair does not overlap; here each pair
+is on its own (what SAM-6D gives one proposal at a time).
+
+`exact=False` (`--scoring sam6d+`): the project's choices. A patch is valid from half covered; the
+appearance is the mean best cosine over valid patches only; the visible ratio divides by all valid template
+patches; the geometric box is exclusive in the pixel-index frame of the mask boxes (`projected_boxes`), and
+the points are placed by their visible side (`geometric_scores`). Both give a proposal without depth no
+geometric score (SAM-6D gives it a zero translation): the final score is then the mean of the other two.
 """
 
 from __future__ import annotations
@@ -15,6 +30,7 @@ import torch.nn.functional as F
 
 FORMULA_RGBD = "(semantic + appearance + geometric * visible) / (2 + visible)"
 FORMULA_RGB = "(semantic + appearance) / 2"
+EPSILON = 1e-6  # SAM-6D's, added to the patch counts it divides by
 
 
 def patch_coverage(masks: torch.Tensor, patch_size: int) -> torch.Tensor:
@@ -22,18 +38,33 @@ def patch_coverage(masks: torch.Tensor, patch_size: int) -> torch.Tensor:
     return F.avg_pool2d(masks[:, None].float(), patch_size, stride=patch_size).flatten(1)
 
 
+def valid_patches(coverage: torch.Tensor, threshold: float, exact: bool = True) -> torch.Tensor:
+    """Whether each patch counts: coverage above `threshold` (SAM-6D), or from it on (`exact=False`)."""
+    return coverage > threshold if exact else coverage >= threshold
+
+
 def _similarity(query: torch.Tensor, template: torch.Tensor) -> torch.Tensor:
     """Cosines [N, P, Q] between paired sets of unit patch descriptors [N, P, C] and [N, Q, C]."""
     return torch.bmm(query.float(), template.float().transpose(1, 2))
 
 
+def _zeroed(patches: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """SAM-6D's patch vectors: invalid ones are zero."""
+    return patches.float() * valid[..., None]
+
+
 def appearance_scores(query: torch.Tensor, query_valid: torch.Tensor, template: torch.Tensor,
-                      template_valid: torch.Tensor) -> torch.Tensor:
-    """Per pair [N]: each valid proposal patch takes its best cosine over the template's valid patches; the
-    mean over the proposal's valid patches, clamped to [0, 1] (0 when either side has no valid patch).
+                      template_valid: torch.Tensor, exact: bool = True) -> torch.Tensor:
+    """Per pair [N]: the mean over the proposal's patches of each one's best cosine with the template's,
+    clamped to [0, 1] (see the module docstring for the two ways).
 
     query [N, P, C] / template [N, Q, C]: unit patch descriptors; *_valid: bool [N, P] / [N, Q].
     """
+    if exact:
+        zeroed = _zeroed(query, query_valid)
+        similarity = _similarity(zeroed, _zeroed(template, template_valid))
+        count = torch.count_nonzero(zeroed.sum(dim=-1), dim=-1)
+        return (similarity.amax(dim=2).sum(dim=1) / (count + EPSILON)).clamp(0.0, 1.0)
     similarity = _similarity(query, template).masked_fill(~template_valid[:, None, :], float("-inf"))
     best = similarity.amax(dim=2).masked_fill(~query_valid, 0.0)
     best = best.nan_to_num(neginf=0.0)  # no valid template patch: nothing matches
@@ -43,9 +74,13 @@ def appearance_scores(query: torch.Tensor, query_valid: torch.Tensor, template: 
 
 
 def visible_ratios(query: torch.Tensor, query_valid: torch.Tensor, template: torch.Tensor,
-                   template_valid: torch.Tensor, threshold: float = 0.5) -> torch.Tensor:
-    """Per pair [N]: the share of the template's valid patches whose best cosine over the proposal's valid
-    patches is above `threshold` (0 when the template has no valid patch)."""
+                   template_valid: torch.Tensor, threshold: float = 0.5, exact: bool = True) -> torch.Tensor:
+    """Per pair [N]: the share of the template's patches whose best cosine over the proposal's patches is above
+    `threshold`; of those with a non-zero best (SAM-6D), or of all valid ones (`exact=False`; 0 without)."""
+    if exact:
+        best = _similarity(_zeroed(query, query_valid), _zeroed(template, template_valid)).amax(dim=1)
+        matched = torch.count_nonzero(best * (best > threshold), dim=1)
+        return matched / (torch.count_nonzero(best, dim=1) + EPSILON)
     similarity = _similarity(query, template).masked_fill(~query_valid[:, :, None], float("-inf"))
     matched = (similarity.amax(dim=1) > threshold) & template_valid
     return matched.sum(dim=1) / template_valid.sum(dim=1).clamp(min=1)
@@ -142,6 +177,49 @@ def geometric_scores(points: torch.Tensor, rotations: torch.Tensor, masks: torch
     projected = projected_boxes(placed, torch.eye(3, device=points.device).expand(len(points), 3, 3), identity, K,
                                 tuple(depth.shape))
     scores = paired_box_iou(projected, boxes.to(projected.device).float())
+    return torch.where(has_depth.to(scores.device), scores, torch.zeros_like(scores)), has_depth
+
+
+def inclusive_boxes(boxes: torch.Tensor) -> torch.Tensor:
+    """xyxy boxes with max exclusive -> SAM's, whose max is the last pixel (x1 - 1, y1 - 1)."""
+    return boxes - boxes.new_tensor([0, 0, 1, 1])
+
+
+def sam6d_box_iou(first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
+    """IoU [N] of xyxy boxes first[i] and second[i] as SAM-6D's `compute_iou` (sizes x1 - x0, no + 1), 0 for
+    a pair whose intersection is empty in either direction, each pair on its own."""
+    first, second = first.float(), second.float()
+    size = (torch.minimum(first[:, 2:], second[:, 2:]) - torch.maximum(first[:, :2], second[:, :2]))
+    intersection = size.prod(dim=1)
+    union = (first[:, 2:] - first[:, :2]).prod(dim=1) + (second[:, 2:] - second[:, :2]).prod(dim=1) - intersection
+    overlap = (size > 0).all(dim=1)
+    return torch.where(overlap, intersection / torch.where(overlap, union, torch.ones_like(union)),
+                       torch.zeros_like(union))
+
+
+def sam6d_projected_boxes(points: torch.Tensor, rotations: torch.Tensor, translations: torch.Tensor,
+                          K: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """SAM-6D's xyxy boxes [N, 4] (integers, max inclusive) of model points [N, M, 3] rotated, their origin moved
+    to the translations [N, 3] and projected with K: pixel coordinates truncated toward zero, clamped to the
+    image `size` (H, W)."""
+    camera = points.float() @ rotations.float().transpose(1, 2) + translations.float()[:, None, :]
+    homogeneous = camera @ K.float().T
+    uv = (homogeneous[..., :2] / homogeneous[..., 2:].clamp(min=1e-6)).to(torch.int32)
+    height, width = size
+    u, v = uv[..., 0].clamp(0, width - 1), uv[..., 1].clamp(0, height - 1)
+    return torch.stack([u.amin(dim=1), v.amin(dim=1), u.amax(dim=1), v.amax(dim=1)], dim=1)
+
+
+def sam6d_geometric_scores(points: torch.Tensor, rotations: torch.Tensor, masks: torch.Tensor, boxes: torch.Tensor,
+                           depth: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """SAM-6D's geometric score [N] (`project_template_to_image` + `compute_geometric_score`): the IoU
+    (`sam6d_box_iou`) of each proposal's box (xyxy, max exclusive, made inclusive here) with the box of its
+    object's points [N, M, 3] (mm) rotated by the best template's rotation, the model's origin at the mean of
+    the proposal's back-projected depth; and whether the proposal had depth (bool [N]; else 0)."""
+    translations, has_depth = depth_translations(masks, depth, K)
+    K = K.to(points.device)
+    projected = sam6d_projected_boxes(points, rotations, translations.to(points.device), K, tuple(depth.shape))
+    scores = sam6d_box_iou(projected, inclusive_boxes(boxes.to(projected.device)))
     return torch.where(has_depth.to(scores.device), scores, torch.zeros_like(scores)), has_depth
 
 
