@@ -3,7 +3,7 @@
 - `ablation`: the paper's ablation, AP for descriptors x proposals x view aggregations on the held-out scene
   (`scenes/heldout.toml`: objects and a seed that no test uses). Proposals and their descriptors are computed
   once per image and reused for every aggregation, so the table isolates each factor.
-- `scoring`: AP for proposers {gt, classical, rgbd, rgbd+classical} x scorings {cnos, sam6d} with
+- `scoring`: AP for proposers {gt, classical, rgbd, rgbd+classical} x scorings {cnos, sam6d, sam6d+} with
   EfficientNet-Lite0, on `heldout.toml` and the harder `cluttered.toml`, with the median seconds per image of
   each stage (wall and CPU) and the load average.
 - `real`: the LINEMOD example in ../shared/data/real/lm_example (RGB-D, obj 5): the IoU of the top obj-5
@@ -48,6 +48,7 @@ from cnos_runtime.config import (  # noqa: E402
     MatchingConfig,
     Sam2Config,
     SegmenterConfig,
+    segmenter_config,
 )
 from cnos_runtime.depth import read_camera  # noqa: E402
 from cnos_runtime.descriptors import RANDOM_WEIGHTS, build_descriptor  # noqa: E402
@@ -69,8 +70,8 @@ SCENES = ("heldout", "cluttered")
 LM_EXAMPLE = REPO.parent / "shared" / "data" / "real" / "lm_example"
 LM_OBJ_ID = 5
 # (proposer, scoring) pairs run on the LINEMOD example
-REAL_RUNS = (("rgbd", "sam6d"), ("rgbd", "cnos"), ("rgbd+classical", "sam6d"), ("classical", "cnos"),
-             ("classical", "sam6d"))
+REAL_RUNS = (("rgbd", "sam6d"), ("rgbd", "sam6d+"), ("rgbd", "cnos"), ("rgbd+classical", "sam6d"),
+             ("rgbd+classical", "sam6d+"), ("classical", "cnos"), ("classical", "sam6d"), ("classical", "sam6d+"))
 
 
 def render(work: Path, scene: str, images: int, samples: int) -> tuple[Path, object]:
@@ -211,7 +212,7 @@ def scoring_rows(work: Path, scene: str, bank, descriptor, args) -> list[tuple]:
             walls.append(time.perf_counter() - wall)
             cpus.append(time.process_time() - cpu)
         for scoring in SCORINGS:
-            segmenter = Segmenter(bank, Replay(proposed), descriptor, SegmenterConfig(scoring=scoring))
+            segmenter = Segmenter(bank, Replay(proposed), descriptor, segmenter_config(scoring))
             entries, stages, stage_cpus = [], {"descriptors": [], "matching": []}, []
             for (scene_id, im_id), (image, depth, K) in frames.items():
                 cpu = time.process_time()
@@ -279,7 +280,7 @@ def real_table(work: Path, args) -> None:
     print("|" + " --- |" * 7)
     for proposer_name, scoring in REAL_RUNS:
         proposer = build_proposer(proposer_name)
-        segmenter = Segmenter(bank, proposer, descriptor, SegmenterConfig(scoring=scoring))
+        segmenter = Segmenter(bank, proposer, descriptor, segmenter_config(scoring))
         wall, cpu = time.perf_counter(), time.process_time()
         detections = segmenter.segment(image, depth=depth, K=K)
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu

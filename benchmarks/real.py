@@ -1,0 +1,276 @@
+"""Accuracy on real photos: LM-O's test images (BOP 2D detection, no masks), the HOPE and the LINEMOD photo.
+
+- `lmo`: the first `--images` target images of ../shared/data/real/lmo_dev (LM-O scene 2, Kinect v1 RGB, no
+  depth, no masks), its 8 models onboarded as `cnos-onboard` does (`--views`, default 42) into a
+  EfficientNet-Lite0 bank. Per proposer x scoring: BOP's bbox AP (`cnos eval --ann-type bbox`: amodal
+  `bbox_obj`, instances under 10 % visible ignored) and AP per object; the recall of the instances at least
+  10 % visible at box IoU >= 0.5 with their visible box (`bbox_visib`): by any proposal the scorer is given
+  (after the proposal filter), by any detection of the right object, by the top-scored detection of the right
+  object in the image; proposals per image; seconds per image (proposals + descriptors + matching: wall,
+  CPU-seconds of this process, 1-min load average). Without depth, `sam6d` and `sam6d+` use
+  (semantic + appearance) / 2, and `rgbd` proposers cannot run. No `gt` row: the dataset has no masks.
+- `photos`: the LINEMOD photo of ../shared/data/real/lm_example (RGB-D, obj 5; SAM-6D's example) and the HOPE
+  photo of ../shared/data/real/cnos_demo (RGB, the BBQ-sauce bottle; CNOS's demo): the mask IoU of the top
+  detection of the object with the mask each project published (the green overlay of its result image).
+
+Proposers are looked up by name in the registry (`--proposers`, default every one of classical, rgbd,
+rgbd+classical and learned that is registered); those needing depth run on the LINEMOD photo only.
+Packs and banks are cached in WORK (default `.bench/real`, git-ignored); results JSON go there too.
+Usage: python benchmarks/real.py [--work DIR] [--parts lmo,photos] [--images 20] [--views 42]
+       [--proposers classical,learned] [--scorings cnos,sam6d,sam6d+]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from accuracy import LM_EXAMPLE, LM_OBJ_ID, Replay, mask_ious, onboarded, published_mask  # noqa: E402
+from scipy import ndimage  # noqa: E402
+from torchvision.ops import box_iou  # noqa: E402
+
+from cnos_runtime import bop_io  # noqa: E402
+from cnos_runtime.bank import build_bank, load_bank, save_bank  # noqa: E402
+from cnos_runtime.config import SCORINGS, SegmenterConfig, segmenter_config  # noqa: E402
+from cnos_runtime.depth import read_camera  # noqa: E402
+from cnos_runtime.descriptors import build_descriptor  # noqa: E402
+from cnos_runtime.evaluation import EvaluationConfig, evaluate  # noqa: E402
+from cnos_runtime.images import load_rgb  # noqa: E402
+from cnos_runtime.memory import fix_mmap_threshold  # noqa: E402
+from cnos_runtime.pack import load_pack  # noqa: E402
+from cnos_runtime.preprocess import proposal_image  # noqa: E402
+from cnos_runtime.proposals import PROPOSERS, build_proposer  # noqa: E402
+from cnos_runtime.proposals.filter import filter_proposals  # noqa: E402
+from cnos_runtime.results import detection_entries, write_results_atomic  # noqa: E402
+from cnos_runtime.segmenter import Segmenter  # noqa: E402
+
+REAL = REPO.parent / "shared" / "data" / "real"
+LMO = REAL / "lmo_dev"
+HOPE = REAL / "cnos_demo"
+LMO_SCENE = 2
+CANDIDATE_PROPOSERS = ("classical", "rgbd", "rgbd+classical", "learned")
+DEPTH_PROPOSERS = ("rgbd", "rgbd+classical")
+MIN_VISIB = 0.1
+HIT_IOU = 0.5
+
+
+class Clock:
+    """Wall seconds, CPU-seconds of this process and the load average at the end."""
+
+    def __enter__(self):
+        self.wall, self.cpu = time.perf_counter(), time.process_time()
+        return self
+
+    def __exit__(self, *exc):
+        self.wall, self.cpu = time.perf_counter() - self.wall, time.process_time() - self.cpu
+        self.load = os.getloadavg()[0]
+
+
+def cached_bank(work: Path, name: str, models: list[Path], obj_ids: list[int], views: int, descriptor):
+    path = work / f"bank-{name}.safetensors"
+    if path.exists():
+        return load_bank(path, descriptor)
+    pack = onboarded(work, name, models, obj_ids, views)
+    return load_bank(save_bank(build_bank(load_pack(pack), descriptor, progress=False), path), descriptor)
+
+
+def lmo_view(work: Path, images: int) -> tuple[Path, list[int]]:
+    """WORK/lmo-N: lmo_dev's scene linked, with a targets file of its first N target images only."""
+    targets = bop_io.load_targets(LMO / bop_io.TARGETS_FILE)
+    im_ids = sorted({t["im_id"] for t in targets if t["scene_id"] == LMO_SCENE})[:images]
+    root = work / f"lmo-{len(im_ids)}"
+    scene = root / "test" / f"{LMO_SCENE:06d}"
+    if not scene.exists():
+        scene.mkdir(parents=True)
+        (root / "models").symlink_to(LMO / "models")
+        for item in (LMO / "test" / f"{LMO_SCENE:06d}").iterdir():
+            (scene / item.name).symlink_to(item)
+        kept = [t for t in targets if t["im_id"] in set(im_ids)]
+        bop_io.save_json_atomic(root / bop_io.TARGETS_FILE, kept)
+    return root, im_ids
+
+
+def visible_instances(layout: bop_io.DatasetLayout, im_id: int) -> list[tuple[int, torch.Tensor]]:
+    """(obj_id, visible box xyxy, max exclusive) of the instances at least MIN_VISIB visible."""
+    gts = bop_io.load_scene_gt(layout.scene_gt_path(LMO_SCENE))[im_id]
+    infos = bop_io.load_scene_gt_info(layout.scene_gt_info_path(LMO_SCENE))[im_id]
+    found = []
+    for gt, info in zip(gts, infos, strict=True):
+        x, y, w, h = info["bbox_visib"]  # calc_gt_info: w = x_max - x_min
+        if info["visib_fract"] >= MIN_VISIB and info["px_count_visib"] > 0:
+            found.append((gt["obj_id"], torch.tensor([[x, y, x + w + 1, y + h + 1]], dtype=torch.float32)))
+    return found
+
+
+def hits(boxes: torch.Tensor, target: torch.Tensor) -> bool:
+    return bool(len(boxes)) and float(box_iou(boxes.float(), target).max()) >= HIT_IOU
+
+
+def lmo_part(work: Path, args, descriptor) -> list[dict]:
+    obj_ids = sorted(bop_io.load_models_info(LMO / "models" / "models_info.json"))
+    bank = cached_bank(work, f"pack-lmo-{args.views}", [LMO / "models" / f"obj_{i:06d}.ply" for i in obj_ids],
+                       obj_ids, args.views, descriptor)
+    root, im_ids = lmo_view(work, args.images)
+    layout = bop_io.DatasetLayout(root)
+    geometry = bank.preprocess_config.geometry
+    filter_config = SegmenterConfig().proposal_filter
+    images = {im_id: load_rgb(layout.image_path(LMO_SCENE, im_id)) for im_id in im_ids}
+    truth = {im_id: visible_instances(layout, im_id) for im_id in im_ids}
+    rows = []
+    for proposer_name in args.proposers:
+        if proposer_name in DEPTH_PROPOSERS:
+            continue
+        proposer = build_proposer(proposer_name)
+        proposed, proposal_clock = {}, {}
+        for im_id in im_ids:
+            with Clock() as clock:
+                proposed[im_id] = proposer(proposal_image(images[im_id], geometry))
+            proposal_clock[im_id] = clock
+        filtered = {im_id: filter_proposals(p, filter_config, geometry) for im_id, p in proposed.items()}
+        instances = [(im_id, obj_id, box) for im_id in im_ids for obj_id, box in truth[im_id]]
+        any_hit = np.mean([hits(filtered[im_id].boxes, box) for im_id, _, box in instances])
+        for scoring in args.scorings:
+            replay = Replay({(LMO_SCENE, im_id): p for im_id, p in proposed.items()})
+            segmenter = Segmenter(bank, replay, descriptor, segmenter_config(scoring))
+            entries, walls, cpus, loads, right, top = [], [], [], [], [], []
+            for im_id in im_ids:
+                with Clock() as clock:
+                    detections = segmenter.segment(images[im_id], scene_id=LMO_SCENE, image_id=im_id)
+                walls.append(proposal_clock[im_id].wall + clock.wall)
+                cpus.append(proposal_clock[im_id].cpu + clock.cpu)
+                loads.append(clock.load)
+                entries += detection_entries(detections, LMO_SCENE, im_id, seconds=walls[-1])
+                for obj_id, box in truth[im_id]:
+                    mine = detections.obj_ids == obj_id
+                    right.append(hits(detections.boxes[mine], box))
+                    best = torch.nonzero(mine).flatten()
+                    best = best[detections.scores[best].argmax()] if len(best) else None
+                    top.append(best is not None and hits(detections.boxes[best:best + 1], box))
+            method = f"real{proposer_name.replace('+', 'plus')}{scoring.replace('+', 'plus')}"
+            stats, per_object = {"AP": 0.0}, {}
+            if entries:
+                results = write_results_atomic(work / f"{method}_{root.name.replace('-', '')}-test.json", entries)
+                report = evaluate(results, root, "test", EvaluationConfig(ann_type="bbox"))
+                stats, per_object = report.stats, report.per_object_ap
+            row = {"proposer": proposer_name, "scoring": scoring, "AP": stats["AP"],
+                   "AP50": stats.get("AP50", 0.0), "per_object_AP": per_object, "recall_any": float(any_hit),
+                   "recall_right": float(np.mean(right)), "recall_top": float(np.mean(top)),
+                   "proposals_per_image": float(np.mean([len(p) for p in filtered.values()])),
+                   "seconds": float(np.mean(walls)), "cpu_seconds": float(np.mean(cpus)),
+                   "load": float(np.mean(loads)), "images": len(im_ids), "instances": len(instances)}
+            rows.append(row)
+            print(f"  lmo {proposer_name} {scoring}: bbox AP {row['AP']:.3f}, recall any/right/top "
+                  f"{row['recall_any']:.3f}/{row['recall_right']:.3f}/{row['recall_top']:.3f}, "
+                  f"{row['seconds']:.1f} s/image ({row['cpu_seconds']:.1f} CPU-s), load {row['load']:.1f}", flush=True)
+    return rows
+
+
+def top_detection_iou(detections, obj_id: int, reference: torch.Tensor) -> tuple[float | None, float | None]:
+    ours = detections.obj_ids == obj_id
+    if not ours.any():
+        return None, None
+    top = int(torch.nonzero(ours)[detections.scores[ours].argmax()])
+    return float(mask_ious(detections.masks[top:top + 1], reference)[0]), float(detections.scores[top])
+
+
+def photos_part(work: Path, args, descriptor) -> list[dict]:
+    rows = []
+    photos = []
+    if LM_EXAMPLE.is_dir():
+        K, depth_scale = read_camera(LM_EXAMPLE / "camera.json")
+        photos.append(("LINEMOD", LM_OBJ_ID, [LM_EXAMPLE / f"obj_{LM_OBJ_ID:06d}.ply"],
+                       load_rgb(LM_EXAMPLE / "rgb.png"), bop_io.read_depth(LM_EXAMPLE / "depth.png", depth_scale), K,
+                       torch.from_numpy(published_mask(LM_EXAMPLE / "reference_ism_result.png"))))
+    if HOPE.is_dir():
+        green = published_mask(HOPE / "reference_result.png")
+        reference = ndimage.binary_fill_holes(ndimage.binary_closing(green, iterations=2))
+        photos.append(("HOPE", 1, [HOPE / "hope_000002.ply"], load_rgb(HOPE / "bba_sauce_rgb.png"), None, None,
+                       torch.from_numpy(reference)))
+    for name, obj_id, models, image, depth, K, reference in photos:
+        bank = cached_bank(work, f"pack-{name.lower()}-{args.views}", models, [obj_id], args.views, descriptor)
+        for proposer_name in args.proposers:
+            if proposer_name in DEPTH_PROPOSERS and depth is None:
+                continue
+            proposer = build_proposer(proposer_name)
+            best = 0.0
+            for scoring in args.scorings:
+                segmenter = Segmenter(bank, proposer, descriptor, segmenter_config(scoring))
+                with Clock() as clock:
+                    detections = segmenter.segment(image, depth=depth, K=K)
+                if scoring == args.scorings[0]:
+                    geometry = bank.preprocess_config.geometry
+                    proposals = proposer(proposal_image(image, geometry), depth=depth, K=K)
+                    best = float(mask_ious(proposals.masks, reference).max()) if len(proposals) else 0.0
+                iou, score = top_detection_iou(detections, obj_id, reference)
+                rows.append({"photo": name, "proposer": proposer_name, "scoring": scoring, "top_iou": iou,
+                             "top_score": score, "best_proposal_iou": best, "seconds": clock.wall,
+                             "cpu_seconds": clock.cpu, "load": clock.load, "depth": depth is not None})
+                shown = "no detection" if iou is None else f"{iou:.3f} (score {score:.3f})"
+                print(f"  {name} {proposer_name} {scoring}: top detection IoU {shown}, best proposal {best:.3f}, "
+                      f"{clock.wall:.1f} s ({clock.cpu:.1f} CPU-s), load {clock.load:.1f}", flush=True)
+    return rows
+
+
+def print_tables(lmo_rows: list[dict], photo_rows: list[dict]) -> None:
+    if lmo_rows:
+        first = lmo_rows[0]
+        print(f"\nLM-O scene 2, {first['images']} images, {first['instances']} instances >= 10 % visible; bbox AP as "
+              "bop_toolkit; recall at box IoU >= 0.5 with the visible box; wall s (CPU-s) per image, load")
+        print("| proposals | scoring | bbox AP | AP50 | recall: any proposal | right object | top-scored | "
+              "proposals/image | s/image (CPU-s) | load |")
+        print("|" + " --- |" * 10)
+        for r in lmo_rows:
+            print(f"| {r['proposer']} | {r['scoring']} | {r['AP']:.3f} | {r['AP50']:.3f} | {r['recall_any']:.3f} | "
+                  f"{r['recall_right']:.3f} | {r['recall_top']:.3f} | {r['proposals_per_image']:.1f} | "
+                  f"{r['seconds']:.1f} ({r['cpu_seconds']:.1f}) | {r['load']:.1f} |")
+        objects = sorted({k for r in lmo_rows for k in r["per_object_AP"]})
+        print("\nbbox AP per object\n| proposals | scoring | " + " | ".join(f"obj {o}" for o in objects) + " |")
+        print("|" + " --- |" * (len(objects) + 2))
+        for r in lmo_rows:
+            cells = ["n/a" if r["per_object_AP"].get(o) is None else f"{r['per_object_AP'][o]:.3f}" for o in objects]
+            print(f"| {r['proposer']} | {r['scoring']} | " + " | ".join(cells) + " |")
+    if photo_rows:
+        print("\n| photo | proposals | scoring | top detection mask IoU | its score | best proposal IoU | "
+              "s (CPU-s) | load |")
+        print("|" + " --- |" * 8)
+        for r in photo_rows:
+            iou = "no detection | -" if r["top_iou"] is None else f"{r['top_iou']:.3f} | {r['top_score']:.3f}"
+            print(f"| {r['photo']} | {r['proposer']} | {r['scoring']} | {iou} | {r['best_proposal_iou']:.3f} | "
+                  f"{r['seconds']:.1f} ({r['cpu_seconds']:.1f}) | {r['load']:.1f} |")
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--work", type=Path, default=REPO / ".bench" / "real")
+    parser.add_argument("--parts", default="lmo,photos")
+    parser.add_argument("--images", type=int, default=20, help="LM-O target images (of 100)")
+    parser.add_argument("--views", type=int, default=42)
+    parser.add_argument("--proposers", default=",".join(p for p in CANDIDATE_PROPOSERS if p in PROPOSERS))
+    parser.add_argument("--scorings", default=",".join(SCORINGS))
+    args = parser.parse_args(argv)
+    args.proposers, args.scorings = args.proposers.split(","), args.scorings.split(",")
+    unknown = [p for p in args.proposers if p not in PROPOSERS] + [s for s in args.scorings if s not in SCORINGS]
+    if unknown:
+        parser.error(f"unknown proposer or scoring: {', '.join(unknown)}")
+    fix_mmap_threshold()
+    args.work.mkdir(parents=True, exist_ok=True)
+    descriptor = build_descriptor("efficientnet_lite0")
+    parts = args.parts.split(",")
+    lmo_rows = lmo_part(args.work, args, descriptor) if "lmo" in parts and LMO.is_dir() else []
+    photo_rows = photos_part(args.work, args, descriptor) if "photos" in parts else []
+    bop_io.save_json_atomic(args.work / "real.json", {"lmo": lmo_rows, "photos": photo_rows,
+                                                       "args": {k: str(v) for k, v in vars(args).items()}})
+    print_tables(lmo_rows, photo_rows)
+
+
+if __name__ == "__main__":
+    main()
