@@ -15,7 +15,8 @@
 
 Proposers are looked up by name in the registry (`--proposers`, default every one of classical, rgbd,
 rgbd+classical and learned that is registered); those needing depth run on the LINEMOD photo only.
-Packs and banks are cached in WORK (default `.bench/real`, git-ignored); results JSON go there too.
+Packs and banks are cached in WORK (default `.bench/real`, git-ignored); results JSON and the figures
+(real-PARTS-PROPOSERS-SCORINGS.json) go there too.
 Usage: python benchmarks/real.py [--work DIR] [--parts lmo,photos] [--images 20] [--views 42]
        [--proposers classical,learned] [--scorings cnos,sam6d,sam6d+]
 """
@@ -267,7 +268,8 @@ def main(argv: list[str] | None = None) -> None:
     parts = args.parts.split(",")
     lmo_rows = lmo_part(args.work, args, descriptor) if "lmo" in parts and LMO.is_dir() else []
     photo_rows = photos_part(args.work, args, descriptor) if "photos" in parts else []
-    bop_io.save_json_atomic(args.work / "real.json", {"lmo": lmo_rows, "photos": photo_rows,
+    name = f"real-{'-'.join(parts)}-{'-'.join(args.proposers)}-{'-'.join(args.scorings)}.json".replace("+", "plus")
+    bop_io.save_json_atomic(args.work / name, {"lmo": lmo_rows, "photos": photo_rows,
                                                        "args": {k: str(v) for k, v in vars(args).items()}})
     print_tables(lmo_rows, photo_rows)
 

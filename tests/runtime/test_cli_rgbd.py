@@ -57,6 +57,18 @@ def test_segment_rgbd_with_sam6d(rgbd, bank_file):
     assert [{**entry, "time": 0} for entry in again] == [{**entry, "time": 0} for entry in entries]
 
 
+def test_segment_rgbd_with_sam6d_plus(rgbd, bank_file):
+    """`--scoring sam6d+` runs the same scores with the project's choices: other numbers, same formula."""
+    depth = ("--depth", str(rgbd / "depth.png"), "--camera", str(rgbd / "camera.json"))
+    assert segment(rgbd, bank_file, *depth) == 0
+    exact = json.loads((rgbd / "out" / "results.json").read_text())
+    assert main(["segment", str(rgbd / "image.png"), "--bank", str(bank_file), "--proposals", "classical",
+                 "--scoring", "sam6d+", "--out", str(rgbd / "plus" / "results.json"), *depth]) == 0
+    plus = json.loads((rgbd / "plus" / "results.json").read_text())
+    assert plus and {entry["scoring"] for entry in plus} == {FORMULA_RGBD}
+    assert sorted(e["score"] for e in plus) != pytest.approx(sorted(e["score"] for e in exact), abs=1e-4)
+
+
 def write_bad(rgbd, case):
     """Make one bad input; returns (extra CLI args, the file the error must name)."""
     depth, camera = rgbd / "depth.png", rgbd / "camera.json"
