@@ -9,11 +9,11 @@ Runs in bop_toolkit's Python (numpy, PIL and its requirements, the pycocotools f
 The LM-O test images of `--lmo` come without masks, and calc_gt_coco.py needs them. So a copy gets the masks
 of tests/runtime/lmo_bbox_inputs.py (`mask/` the rectangle of `bbox_obj` inside the image, `mask_visib/`
 `px_count_visib` of its pixels), from which calc_gt_coco derives what it would from BOP's own masks: the
-box of the in-image silhouette and the visible area. Then bop_toolkit's scripts, unchanged
-(benchmarks/bop_toolkit_side.py runs them): `calc_gt_coco.py --dataset lmo` on the BOP-19 targets and
-`eval_bop22_coco.py --ann_type bbox` on the crafted results. Written: the twelve figures and the mean time
-of scores_bop22_coco_bbox.json, the count of annotations and of ignored ones, and a sha256 over the sorted
-(im_id, category, bbox, area, ignore) of calc_gt_coco's annotations (the GT itself stays out of the repo).
+box of the in-image silhouette and the visible area. Then bop_toolkit's scripts run unchanged
+(benchmarks/bop_toolkit_side.py, its output in WORK/side.log): `calc_gt_coco.py --dataset lmo` on the BOP-19
+targets and `eval_bop22_coco.py --ann_type bbox` on the crafted results. Written: the twelve figures and the
+mean time of scores_bop22_coco_bbox.json, the count of annotations and of ignored ones, and a sha256 over the
+sorted (im_id, category, bbox, area, ignore) of calc_gt_coco's annotations (the GT stays out of the repo).
 """
 
 from __future__ import annotations
@@ -21,15 +21,15 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import os
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests" / "runtime"))
+sys.path.insert(0, str(REPO / "benchmarks"))
 
+from bop_toolkit_job import run_side  # noqa: E402
 from lmo_bbox_inputs import SCENE, write_masks, write_results  # noqa: E402
 
 STATS = ("AP", "AP50", "AP75", "AP_small", "AP_medium", "AP_large",
@@ -72,20 +72,14 @@ def main(argv: list[str] | None = None) -> None:
     work = args.work.resolve()
     root = prepare(args.lmo, work)
     write_results(args.lmo, work / "results" / RESULTS)
-    datasets = str(work / "datasets")
-    job = work / "job.json"
-    job.write_text(json.dumps({"toolkit": str(args.bop_toolkit.resolve()), "datasets_path": datasets,
-                               "dataset": "lmo", "tasks": [
+    datasets = work / "datasets"
+    run_side(sys.executable, args.bop_toolkit.resolve(), datasets, "lmo", [
         {"script": "calc_gt_coco", "argv": ["--dataset", "lmo", "--dataset_split", "test", "--datasets_path",
-                                            datasets]},
+                                            str(datasets)]},
         {"script": "eval_bop22_coco", "argv": ["--result_filenames", RESULTS, "--results_path",
                                                str(work / "results"), "--eval_path", str(work / "eval"),
                                                "--ann_type", "bbox", "--targets_filename",
-                                               "test_targets_bop19.json"]}]}))
-    env = {**os.environ, "EGL_PLATFORM": "surfaceless", "BOP_PATH": datasets}
-    env.pop("PYTHONPATH", None)
-    subprocess.run([sys.executable, str(REPO / "benchmarks" / "bop_toolkit_side.py"), str(job)], env=env,
-                   check=True)
+                                               "test_targets_bop19.json"]}], work / "side.log")
     scores = json.loads((work / "eval" / RESULTS[:-5] / "scores_bop22_coco_bbox.json").read_text())
     coco = json.loads((root / "test" / f"{SCENE:06d}" / "scene_gt_coco.json").read_text())
     golden = {"computed_by": f"benchmarks/bop_bbox_conformance.py with thodan/bop_toolkit {args.commit}",
