@@ -143,6 +143,60 @@ def test_resume_skips_checkpointed_images(dataset_and_bank, serial, tmp_path):
     assert_same_results([r for r in results if r["image_id"] != 1], [r for r in serial if r["image_id"] != 1])
 
 
+def test_a_corrupt_checkpoint_is_refused_before_any_work_and_redo_corrupt_segments_only_its_image(
+        dataset_and_bank, serial, tmp_path, capsys):
+    root, bank = dataset_and_bank
+    checkpoints = stopped_run(root, bank, tmp_path, serial)
+    part = checkpoints.path(0, 2)
+    part.write_bytes(part.read_bytes()[:20])  # as a disk fault would leave it
+    with pytest.raises(CnosError) as refused:
+        infer(root, bank, tmp_path, "--resume")
+    message = str(refused.value)
+    assert message.startswith(f"{part}: corrupt checkpoint (invalid JSON") and "delete it" in message
+    assert "--resume --redo-corrupt" in message
+    assert sorted(path.name for path in checkpoints.folder.glob("0*.json")) == [  # no image was segmented
+        f"000000_{im_id:06d}.json" for im_id in range(3)]
+    assert not (tmp_path / RESULTS).exists()
+    with pytest.raises(CnosError, match="--redo-corrupt is for --resume"):
+        infer(root, bank, tmp_path, "--redo-corrupt")
+    capsys.readouterr()
+    assert infer(root, bank, tmp_path, "--resume", "--redo-corrupt") == 0
+    assert f"1 corrupt checkpoint(s) deleted (the first: {part})" in capsys.readouterr().err
+    timings = json.loads((tmp_path / RESULTS).with_suffix(".timings.json").read_text())
+    assert [t.get("resumed", False) for t in timings] == [True, True] + [False] * (IMAGES - 2)  # image 2 redone
+    results = load_results(tmp_path)
+    assert [r["score"] for r in results if r["image_id"] == 1] == [0.123456]  # kept
+    assert_same_results([r for r in results if r["image_id"] != 1], [r for r in serial if r["image_id"] != 1])
+
+
+@pytest.mark.parametrize("damage, reason", [
+    ("list", "not an object of entries and timing"), ("other image", "not all of scene 0 image 1"),
+    ("no overlay", "its overlay"), ("settings", "settings.json: invalid JSON"),
+])
+def test_every_kind_of_corrupt_checkpoint_is_named(tmp_path, damage, reason):
+    settings = {"threshold": 0.5, "overlays": {"top_per_object": 1}}
+    checkpoints = Checkpoints(tmp_path / RESULTS, settings)
+    for im_id in range(2):
+        checkpoints.save(ImageResult(0, im_id, [{"scene_id": 0, "image_id": im_id}], {}, f"000000_{im_id:06d}", b"png"))
+    part = checkpoints.path(0, 1)
+    if damage == "list":
+        part.write_text("[]")
+    elif damage == "other image":
+        part.write_text(json.dumps({"entries": [{"scene_id": 0, "image_id": 0}], "timing": {}}))
+    elif damage == "no overlay":
+        (checkpoints.overlays.folder / "000000_000001.png").unlink()
+    else:
+        (checkpoints.folder / "settings.json").write_text("{")
+    with pytest.raises(CnosError, match=re.escape(reason)) as refused:
+        Checkpoints(tmp_path / RESULTS, settings, resume=True).done([(0, 0), (0, 1)])
+    assert str(refused.value).startswith(str(part if damage != "settings" else checkpoints.folder / "settings.json"))
+    assert str(refused.value).endswith("run without --resume to start again" if damage == "settings" else
+                                       "rerun with --resume --redo-corrupt to do so for every corrupt checkpoint")
+    if damage != "settings":
+        resumed = Checkpoints(tmp_path / RESULTS, settings, resume=True)
+        assert resumed.done([(0, 0), (0, 1)], redo_corrupt=True) == ({(0, 0)}, [part]) and not part.exists()
+
+
 def test_without_resume_checkpoints_are_discarded_and_other_settings_are_refused(dataset_and_bank, serial,
                                                                                   tmp_path):
     root, bank = dataset_and_bank
@@ -166,7 +220,8 @@ def bar_counts(stderr: str) -> list[int]:
 
 def test_a_setting_missing_from_older_checkpoints_counts_as_off(tmp_path):
     Checkpoints(tmp_path / RESULTS, {"threshold": 0.5}).save(ImageResult(0, 0, [], {}))
-    assert Checkpoints(tmp_path / RESULTS, {"threshold": 0.5, "overlays": None}, resume=True).is_done(0, 0)
+    resumed = Checkpoints(tmp_path / RESULTS, {"threshold": 0.5, "overlays": None}, resume=True)
+    assert resumed.done([(0, 0), (0, 1)]) == ({(0, 0)}, [])
     with pytest.raises(CnosError, match=r"other settings \(overlays\)"):
         Checkpoints(tmp_path / RESULTS, {"threshold": 0.5, "overlays": {"top_per_object": 1}}, resume=True)
 
@@ -284,8 +339,9 @@ def test_each_actor_builds_its_segmenter_once(local_ray, dataset_and_bank, tmp_p
     assert len(pids) == len(set(pids)) == 2  # one build in each of the two actors, for eight images
 
 
-def actor_pids() -> list[int]:
-    """Processes of this user's live SegmenterWorker actors (Ray names them ray::SegmenterWorker)."""
+def actor_pids(ancestor: int | None = None) -> list[int]:
+    """Processes of this user's live SegmenterWorker actors (Ray names them ray::SegmenterWorker); with
+    `ancestor`, only those descending from that process (the Ray runtime a `--ray` run started)."""
     pids = []
     for entry in Path("/proc").iterdir():
         try:
@@ -293,7 +349,19 @@ def actor_pids() -> list[int]:
                 pids.append(int(entry.name))
         except OSError:
             continue
-    return pids
+    return [pid for pid in pids if ancestor is None or ancestor in ancestors(pid)]
+
+
+def ancestors(pid: int) -> list[int]:
+    """The parent, grandparent, ... of a process (empty once it is gone)."""
+    chain = []
+    while pid > 1:
+        try:
+            pid = int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            break
+        chain.append(pid)
+    return chain
 
 
 @pytest.mark.slow
@@ -323,6 +391,40 @@ def test_a_killed_worker_has_its_images_retried_and_the_results_equal_the_serial
     pairs = [(r["image_id"], r["category_id"], r["score"]) for r in results]
     assert len(pairs) == len(set(pairs))  # no image counted twice
     assert overlay_files(tmp_path / "vis") == serial_overlays
+
+
+@pytest.mark.slow
+def test_cli_a_killed_worker_is_one_line_of_stderr_and_the_results_equal_the_serial_run(
+        dataset_and_bank, serial, tmp_path):
+    root, bank = dataset_and_bank
+    command = [sys.executable, "-m", "cnos_runtime.cli", "infer-bop", root, "--bank", bank, "--proposals", "gt",
+               "--method", "cnosgt", "--out", tmp_path, "--ray", "--workers", "2"]
+    process = subprocess.Popen([str(a) for a in command], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+    output = {}
+    reader = threading.Thread(target=lambda: output.update(zip(("out", "err"), process.communicate(), strict=True)))
+    reader.start()
+    parts, killed, deadline = tmp_path / f".{RESULTS}.parts", None, time.monotonic() + 400
+    try:
+        while killed is None and process.poll() is None and time.monotonic() < deadline:
+            done = len(list(parts.glob("0*.json"))) if parts.is_dir() else 0
+            pids = actor_pids(ancestor=process.pid)
+            if done >= 1 and pids:  # mid-run: one image checkpointed, the others not yet
+                os.kill(pids[0], signal.SIGKILL)
+                killed = done
+            time.sleep(0.01)
+        reader.join(timeout=max(1.0, deadline - time.monotonic()))
+    finally:
+        if process.poll() is None:
+            process.kill()
+        reader.join()
+    assert killed is not None and killed < IMAGES, "no worker was killed mid-run"
+    assert process.returncode == 0, output["err"]
+    # Ray prints its notes on the dead worker and the retried task to the driver's stdout: none may show.
+    assert output["out"].splitlines() == [f"{tmp_path / RESULTS}: {len(serial)} detections in {IMAGES} target images"]
+    lines = [line for line in re.split(r"[\r\n]", output["err"]) if line.strip() and not line.startswith("infer ")]
+    assert lines == ["cnos infer-bop: a Ray worker died; Ray restarted it and retried its unfinished images"]
+    assert_same_results(load_results(tmp_path), serial)
 
 
 def test_ray_without_the_extra_is_a_one_line_error(dataset_and_bank, tmp_path):
