@@ -5,7 +5,7 @@ are cut by the image border, few images, low samples), onboards three of its mod
 textured) into a small pack with PNG depth, runs `cnos infer-bop` and `cnos eval` on the dataset, then prints:
 
 - without bop_toolkit: visib_fract of every instance against a reference made independently (the model
-  rasterised with its GT pose on a canvas three times the image, tests/raster.py), the amodal masks against
+  rasterised with its GT pose on a canvas three times the image, tests/helpers/raster.py), the amodal masks against
   that rasterisation, and the AP of `cnos eval`;
 - with `--bop-toolkit DIR --bop-python PY` (a thodan/bop_toolkit checkout and a Python that has its
   requirements: vispy, PyOpenGL, its pycocotools fork): bop_toolkit's own scripts, unchanged, in a subprocess
@@ -40,13 +40,13 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "tests"))  # raster.py: the tests' independent numpy rasteriser
+sys.path.insert(0, str(REPO / "tests"))  # helpers/raster.py: the tests' independent numpy rasteriser
 
 import bpy  # noqa: E402
 import numpy as np  # noqa: E402
+from helpers.raster import iou, rasterise_depth  # noqa: E402
 from PIL import Image  # noqa: E402
 from pycocotools import mask as mask_utils  # noqa: E402
-from raster import iou, rasterise_depth  # noqa: E402
 
 from blender_addon.core.config import OnboardConfig  # noqa: E402
 from blender_addon.core.onboard import onboard  # noqa: E402
@@ -132,7 +132,7 @@ def load_model(layout: bop_io.DatasetLayout, obj_id: int):
 
 
 def independent_checks(dataset: Path) -> None:
-    """visib_fract against the model rasterised on a 3x canvas (tests/raster.py), masks against the raster."""
+    """visib_fract against the model rasterised on a 3x canvas (tests/helpers/raster.py), masks against the raster."""
     layout = bop_io.DatasetLayout(dataset, "test")
     models = {}
     diffs, ious, truncated, hidden = [], [], 0, 0

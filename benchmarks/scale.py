@@ -5,7 +5,7 @@
 1. Onboarding the 4 models of scenes/assets (soup can, cereal box, mug, bracket) with the default settings:
    serial (no Ray, Cycles on all cores) and on a local Ray runtime with 1 and 2 workers (one task per model,
    one Cycles thread per task). Target: 2 workers >= 1.6x faster than 1.
-2. infer-bop on 8 images of a synthetic BOP dataset (tests/runtime/synthetic_bop.py, efficientnet_lite0
+2. infer-bop on 8 images of a synthetic BOP dataset (tests/helpers/synthetic_bop.py, efficientnet_lite0
    bank), serial and with 1 and 2 Ray actors.
 3. Scheduling overhead: a no-op Ray task (reused worker, and a fresh worker process as onboarding uses with
    max_calls=1) and a no-op actor call, per call.
@@ -97,9 +97,9 @@ def child_onboard(args) -> dict:
 
 def synthetic_dataset(folder: Path) -> tuple[Path, Path]:
     """8 test images of two boxes and a bank from the dataset's own train_pbr templates (as the tests make)."""
-    sys.path.insert(0, str(REPO / "tests" / "runtime"))
+    sys.path.insert(0, str(REPO / "tests"))
     import numpy as np
-    from synthetic_bop import write_test_split, write_train_pbr
+    from helpers.synthetic_bop import write_test_split, write_train_pbr
 
     from cnos_runtime.bank import build_bank, save_bank
     from cnos_runtime.descriptors import build_descriptor

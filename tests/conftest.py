@@ -1,5 +1,6 @@
-"""Shared fixtures: paths to the repository and to the read-only real data in ../shared."""
+"""Shared fixtures: paths to the repository and to the read-only real data in ../shared, Python's SIGINT handler."""
 
+import signal
 from pathlib import Path
 
 import pytest
@@ -14,3 +15,21 @@ def shared_real() -> Path:
     if not SHARED_REAL.is_dir():
         pytest.skip(f"real sample data not found at {SHARED_REAL}")
     return SHARED_REAL
+
+
+@pytest.fixture
+def default_sigint():
+    """Python's own SIGINT handler, whatever the test runner was started with (a background job ignores SIGINT)."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
+SLOW_TIMEOUT_S = 1200  # a `slow` test renders or runs models end to end; every other test has pyproject's 120 s
+
+
+@pytest.hookimpl(trylast=True)  # after the folders' conftests have marked their tests
+def pytest_collection_modifyitems(items):
+    for item in items:
+        if item.get_closest_marker("slow") and not item.get_closest_marker("timeout"):
+            item.add_marker(pytest.mark.timeout(SLOW_TIMEOUT_S))

@@ -6,7 +6,7 @@ import bpy
 import numpy as np
 import pytest
 import trimesh
-from pack_checks import FLAT_PLY
+from helpers.pack_checks import FLAT_PLY
 
 from blender_addon.core.config import OnboardConfig
 from blender_addon.core.errors import InputError

@@ -1,11 +1,9 @@
-"""The bpy helpers of core/blend.py and the one framing sphere of core/camera.py."""
+"""The bpy helpers of core/blend.py."""
 
 import bpy
 import numpy as np
-import pytest
 
 from blender_addon.core import blend
-from blender_addon.core.camera import bounding_sphere
 
 
 def _cube(name: str, location=(0.0, 0.0, 0.0)):
@@ -55,13 +53,6 @@ def test_kept_selection_gives_back_the_selection_and_the_active_object():
         bpy.data.objects.remove(second, do_unlink=True)  # a saved object removed meanwhile is skipped
     assert sorted(o.name for o in bpy.context.selected_objects) == ["first"]
     assert bpy.context.view_layer.objects.active == first and not sphere.select_get()
-
-
-def test_bounding_sphere_is_centred_on_the_box_and_reaches_the_farthest_point():
-    points = np.array([[0.0, 0.0, 0.0], [4.0, 0.0, 0.0], [0.0, 2.0, 0.0], [1.0, 1.0, 6.0]])
-    centre, radius = bounding_sphere(points)
-    np.testing.assert_allclose(centre, [2.0, 1.0, 3.0])
-    assert radius == pytest.approx(np.sqrt(4.0 + 1.0 + 9.0))  # the first three points; (1, 1, 6) is sqrt(10) away
 
 
 def test_convex_hull_vertices_are_the_corners_of_a_filled_cube():

@@ -11,8 +11,6 @@ from pathlib import Path
 import pytest
 import trimesh
 
-from blender_addon.core.interrupts import during_render, sigint_recorded
-
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -51,11 +49,6 @@ def test_cli_bad_input_exits_non_zero_with_one_line(tmp_path, args, reason):
     assert not (tmp_path / "pack").exists()
 
 
-def test_cli_rejects_a_view_count_that_is_not_an_icosphere(tmp_path):
-    result = run_cli(tmp_path / "m.ply", "--out", tmp_path / "pack", "--views", "40")
-    assert result.returncode == 2 and "invalid choice: 40" in result.stderr
-
-
 @pytest.mark.parametrize("delay", [0.0, 0.05, 0.15, 0.4])
 def test_ctrl_c_during_the_renders_says_interrupted_and_exits_130(tmp_path, delay, default_sigint):
     """SIGINT at several points of the renders (Cycles' Python callbacks would swallow a KeyboardInterrupt)."""
@@ -78,36 +71,6 @@ def test_ctrl_c_during_the_renders_says_interrupted_and_exits_130(tmp_path, dela
     assert "Traceback" not in stderr and "lacks passes" not in stderr
     # no pack, no temporary folder; the lock file stays (test_pack_lock.py)
     assert sorted(path.name for path in tmp_path.iterdir()) == [".pack.lock", "cube.glb"]
-
-
-@pytest.fixture
-def default_sigint():
-    """Python's own SIGINT handler, whatever the test runner was started with (a background job ignores SIGINT)."""
-    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
-    yield
-    signal.signal(signal.SIGINT, previous)
-
-
-def test_sigint_during_a_render_is_raised_once_the_render_returns(default_sigint):
-    with sigint_recorded():
-        finished = False
-        with pytest.raises(KeyboardInterrupt), during_render():
-            os.kill(os.getpid(), signal.SIGINT)
-            time.sleep(0.05)  # the handler runs here and only records it
-            finished = True
-        assert finished
-        with pytest.raises(KeyboardInterrupt):  # outside a render: at once, as Python's default
-            os.kill(os.getpid(), signal.SIGINT)
-            time.sleep(5)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
-
-
-def test_an_ignored_sigint_stays_ignored(default_sigint):
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # as in a nohup or background job
-    with sigint_recorded(), during_render():
-        os.kill(os.getpid(), signal.SIGINT)
-        time.sleep(0.05)
-    assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
 
 
 def test_obj_with_a_missing_texture_gives_one_error_line_without_blender_noise(tmp_path):

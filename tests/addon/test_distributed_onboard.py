@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-from pack_checks import FLAT_PLY
+from helpers.pack_checks import FLAT_PLY
 from PIL import Image
 
 from blender_addon.core.config import OnboardConfig

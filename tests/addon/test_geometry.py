@@ -6,9 +6,9 @@ import bpy
 import numpy as np
 import pytest
 import trimesh
-from pack_checks import load_model, load_view, rasterise, surface_distances, surface_tree, vertex_depth_bound
+from helpers.pack_checks import load_model, load_view, rasterise, surface_distances, surface_tree, vertex_depth_bound
+from helpers.raster import iou
 from PIL import Image
-from raster import iou
 
 from blender_addon.core import camera
 from blender_addon.core.config import OnboardConfig

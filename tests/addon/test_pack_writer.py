@@ -12,9 +12,9 @@ import bpy
 import numpy as np
 import pytest
 import trimesh
-from pack_checks import load_view, rasterise
+from helpers.pack_checks import load_view, rasterise
+from helpers.raster import iou
 from PIL import Image
-from raster import iou
 from scipy.spatial import cKDTree
 
 from blender_addon.core.config import OnboardConfig

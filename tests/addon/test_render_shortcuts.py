@@ -58,13 +58,6 @@ def test_box_render_equals_the_full_render(lm_scene, K, width, height):
     assert psnr(boxed.rgb, full.rgb) >= 35.0
 
 
-def test_projected_box_is_none_when_a_point_is_behind_the_camera():
-    K = np.array([[100.0, 0.0, 31.5], [0.0, 100.0, 31.5], [0.0, 0.0, 1.0]])
-    points = np.array([[0.0, 0.0, 1.0], [0.1, 0.05, 1.2]])
-    assert camera.projected_box(points, K, np.eye(3), np.zeros(3), 64, 64, 2) == (29, 29, 42, 38)
-    assert camera.projected_box(points - [0, 0, 1.1], K, np.eye(3), np.zeros(3), 64, 64, 2) is None
-
-
 @pytest.mark.parametrize("points", [
     np.random.default_rng(0).normal(size=(1500, 3)) * [30.0, 10.0, 5.0],
     np.c_[np.random.default_rng(1).uniform(-1, 1, size=(400, 2)), np.zeros(400)],  # flat: no solid hull

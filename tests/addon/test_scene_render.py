@@ -10,8 +10,8 @@ import bpy
 import numpy as np
 import pytest
 import trimesh
+from helpers.raster import iou, rasterise_depth
 from PIL import Image
-from raster import iou, rasterise_depth
 from scipy.spatial import cKDTree
 
 from blender_addon.core.errors import InputError
@@ -271,6 +271,15 @@ def test_a_corrupt_model_names_the_spec_and_the_model_and_leaves_nothing(tmp_pat
     assert str(spec.path) in str(caught.value) and str(broken) in str(caught.value)
     assert (len(bpy.data.scenes), len(bpy.data.objects)) == (scenes, objects)
     assert not (tmp_path / "out").exists() and [p.name for p in tmp_path.glob(".out.*")] == [".out.lock"]
+
+
+def test_command_line_reports_a_bad_spec_in_one_line(tmp_path, capsys):
+    path = tmp_path / "bad.toml"
+    path.write_text('[[objects]]\nobj_id = 1\nmodel = "missing.ply"\n')
+    assert scene_cli([str(path), "--out", str(tmp_path / "out")]) == 2
+    error = capsys.readouterr().err.strip()
+    assert error.startswith("cnos-render-scene: error: ") and str(path.resolve()) in error and "missing.ply" in error
+    assert not (tmp_path / "out").exists()
 
 
 def test_train_pbr_split(tmp_path):

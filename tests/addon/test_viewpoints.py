@@ -72,12 +72,3 @@ def test_opencv_pose_round_trip_and_points_in_front_have_positive_z():
     assert (R @ np.array([0.0, 0.0, 0.1]) + t)[1] < 0
 
 
-def test_square_pixel_plan_maps_target_pixels_onto_render_pixels():
-    K = np.array([[500.0, 0.0, 150.0], [0.0, 450.0, 90.0], [0.0, 0.0, 1.0]])
-    K_render, width, height, sx, sy = camera.square_pixel_plan(K, 320, 200)
-    assert K_render[0, 0] == K_render[1, 1] == 500.0
-    point = np.array([0.02, -0.03, 1.0])
-    u, v = (K @ point)[:2]
-    u_render, v_render = (K_render @ point)[:2]
-    assert (u_render, v_render) == pytest.approx((u * sx, v * sy))
-    assert height >= round(199 * sy) + 1 and width == 320

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from helpers.synthetic_pack import BOX_HALF_SIZES, COLOURS, edit_manifest, view_box, write_pack
 from safetensors.torch import save_file
-from synthetic_pack import BOX_HALF_SIZES, COLOURS, edit_manifest, view_box, write_pack
 
 import cnos_runtime
 from cnos_runtime import bank as bank_module
@@ -22,11 +22,6 @@ from cnos_runtime.preprocess import crop_proposals, crop_templates
 @pytest.fixture(scope="module")
 def vits14():
     return build_descriptor("dinov2_vits14", weights=RANDOM_WEIGHTS)
-
-
-@pytest.fixture(scope="module")
-def lite0():
-    return build_descriptor("efficientnet_lite0")
 
 
 @pytest.fixture

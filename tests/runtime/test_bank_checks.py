@@ -4,18 +4,13 @@ import shutil
 
 import pytest
 import torch
-from synthetic_pack import write_pack
+from helpers.synthetic_pack import write_pack
 
 from cnos_runtime.bank import Bank, build_bank, load_bank, save_bank
 from cnos_runtime.descriptors import build_descriptor
 from cnos_runtime.errors import CnosError
 from cnos_runtime.proposals import build_proposer
 from cnos_runtime.segmenter import Segmenter
-
-
-@pytest.fixture(scope="module")
-def lite0():
-    return build_descriptor("efficientnet_lite0")
 
 
 @pytest.fixture

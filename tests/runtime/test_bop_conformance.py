@@ -7,7 +7,7 @@ crafted results files, computed once, outside the test suite:
 - thodan/bop_toolkit commit cea62d651c7e395b2e1962b9749e4e89693c6ac4 and its pycocotools fork
   MartinSmeyer/cocoapi commit 6237ed6f4a37c836911119c3652ffcc7109eacf8 (keeps the GT `ignore` flag), in a
   Python 3.11 venv with numpy 1.26;
-- `python tests/runtime/bop_convention_dataset.py /tmp/bopgold` (dataset folder `datasets/ycbv`, results
+- `python tests/helpers/bop_convention_dataset.py /tmp/bopgold` (dataset folder `datasets/ycbv`, results
   `crafta_ycbv-test.json` and `craftb_ycbv-test.json.gz`);
 - `BOP_PATH=/tmp/bopgold/datasets`; `scripts/calc_gt_coco.py --dataset ycbv --dataset_split test --use_all_gt`
   then `scripts/eval_bop22_coco.py --result_filenames crafta_ycbv-test.json,craftb_ycbv-test.json.gz
@@ -23,7 +23,7 @@ import shutil
 import cv2
 import numpy as np
 import pytest
-from bop_convention_dataset import (
+from helpers.bop_convention_dataset import (
     LAYOUTS,
     LEFT_OUT_OF_BOP19,
     SCENES,

@@ -3,9 +3,8 @@
 import subprocess
 
 import pytest
+from helpers.synthetic_scene import scene
 from PIL import Image
-from synthetic_pack import write_lite0_bank
-from test_segmenter import OBJ_IDS, scene
 
 from cnos_runtime import batch
 from cnos_runtime.bank import load_bank
@@ -14,11 +13,6 @@ from cnos_runtime.commands import infer_bop, segment
 from cnos_runtime.commands.segment import image_jobs
 from cnos_runtime.config import OverlayConfig
 from cnos_runtime.segmenter import build_segmenter
-
-
-@pytest.fixture(scope="module")
-def bank_file(tmp_path_factory):
-    return write_lite0_bank(tmp_path_factory.mktemp("bank"), OBJ_IDS)
 
 
 @pytest.fixture

@@ -6,11 +6,9 @@ import json
 
 import numpy as np
 import pytest
+from helpers.synthetic_bop import write_test_split, write_train_pbr
+from helpers.synthetic_scene import K, scene, scene_depth
 from PIL import Image
-from synthetic_bop import write_test_split, write_train_pbr
-from synthetic_pack import write_lite0_bank
-from test_segmenter import OBJ_IDS, scene
-from test_segmenter_sam6d import K, scene_depth
 
 from cnos_runtime.bank import Bank, build_bank, load_bank, save_bank
 from cnos_runtime.cli import main
@@ -21,11 +19,6 @@ from cnos_runtime.pbr_templates import PbrTemplateConfig, write_pbr_pack
 from cnos_runtime.scoring.scores import FORMULA_RGBD
 
 DEPTH_SCALE = 0.1  # raw PNG value x 0.1 = mm, as BOP's
-
-
-@pytest.fixture(scope="module")
-def bank_file(tmp_path_factory):
-    return write_lite0_bank(tmp_path_factory.mktemp("bank"), OBJ_IDS)
 
 
 @pytest.fixture

@@ -5,23 +5,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers.synthetic_scene import OBJ_IDS, scene
 from PIL import Image
 from pycocotools import mask as mask_utils
-from synthetic_pack import write_pack
-from test_segmenter import OBJ_IDS, scene
 
 from cnos_runtime.bank import load_bank
 from cnos_runtime.cli import main
 from cnos_runtime.commands.segment import image_ids
-
-
-@pytest.fixture(scope="module")
-def bank_file(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("bank")
-    pack = write_pack(folder / "pack", obj_ids=OBJ_IDS)
-    out = folder / "lite0.safetensors"
-    assert main(["bank", str(pack), "--descriptor", "efficientnet_lite0", "--out", str(out)]) == 0
-    return out
 
 
 @pytest.fixture

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from cnos_reference_inputs import OBJ_IDS, PooledProjection, scene, templates
+from helpers.cnos_reference_inputs import OBJ_IDS, PooledProjection, scene, templates
 
 from cnos_runtime.bank import Bank
 from cnos_runtime.config import PreprocessConfig, ProposalFilterConfig

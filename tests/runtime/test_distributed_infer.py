@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from synthetic_bop import write_image, write_test_split, write_train_pbr
+from helpers.synthetic_bop import write_image, write_test_split, write_train_pbr
 
 from cnos_runtime import bop_io
 from cnos_runtime.bank import build_bank, save_bank

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from synthetic_pack import COLOURS, edit_manifest, view_box, view_K, view_pose, write_pack
+from helpers.synthetic_pack import COLOURS, edit_manifest, view_box, view_K, view_pose, write_pack
 
 from cnos_runtime.errors import CnosError
 from cnos_runtime.pack import load_pack

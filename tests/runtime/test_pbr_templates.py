@@ -7,7 +7,7 @@ import shutil
 import cv2
 import numpy as np
 import pytest
-from synthetic_bop import DEPTH_SCALE, K, box_corners, colour_of_image, project_hull, write_train_pbr
+from helpers.synthetic_bop import DEPTH_SCALE, K, box_corners, colour_of_image, project_hull, write_train_pbr
 
 from cnos_runtime import bop_io
 from cnos_runtime.atomic import default_mode

@@ -3,46 +3,14 @@
 import numpy as np
 import pytest
 import torch
-from synthetic_pack import COLOURS, write_pack
+from helpers.synthetic_scene import iou, scene
 
-from cnos_runtime.bank import Bank, build_bank
+from cnos_runtime.bank import Bank
 from cnos_runtime.config import MatchingConfig, SegmenterConfig
 from cnos_runtime.descriptors import RANDOM_WEIGHTS, build_descriptor
 from cnos_runtime.errors import CnosError
-from cnos_runtime.pack import load_pack
 from cnos_runtime.proposals import Proposals, build_proposer
 from cnos_runtime.segmenter import STAGES, Segmenter, build_segmenter
-
-OBJ_IDS = (3, 5, 7)  # red, green, blue rectangles (synthetic_pack.COLOURS)
-
-
-@pytest.fixture(scope="module")
-def lite0():
-    return build_descriptor("efficientnet_lite0")
-
-
-@pytest.fixture(scope="module")
-def bank(tmp_path_factory, lite0):
-    return build_bank(load_pack(write_pack(tmp_path_factory.mktemp("pack") / "pack", obj_ids=OBJ_IDS)), lite0,
-                      progress=False)
-
-
-def scene():
-    """A noisy grey table with a red and a blue rectangle; returns the image and {obj_id: true mask}."""
-    rng = np.random.default_rng(0)
-    image = np.clip(np.full((180, 240, 3), 120.0) + rng.normal(0, 5, (180, 240, 3)), 0, 255).astype(np.uint8)
-    truth = {}
-    for obj_id, colour, (rows, cols) in [(3, COLOURS[0], (slice(30, 90), slice(20, 110))),
-                                         (7, COLOURS[2], (slice(100, 160), slice(140, 220)))]:
-        image[rows, cols] = colour
-        truth[obj_id] = np.zeros(image.shape[:2], bool)
-        truth[obj_id][rows, cols] = True
-    return image, truth
-
-
-def iou(mask: torch.Tensor, truth: np.ndarray) -> float:
-    truth = torch.from_numpy(truth)
-    return float((mask & truth).sum() / (mask | truth).sum())
 
 
 @pytest.fixture(scope="module")

@@ -3,16 +3,13 @@
 import numpy as np
 import pytest
 import torch
-from synthetic_pack import write_pack
-from test_segmenter import OBJ_IDS, iou, scene
+from helpers.synthetic_scene import K, iou, scene, scene_depth
 
-from cnos_runtime.bank import Bank, build_bank
+from cnos_runtime.bank import Bank
 from cnos_runtime.config import SegmenterConfig
 from cnos_runtime.depth import DepthError
-from cnos_runtime.descriptors import build_descriptor
 from cnos_runtime.errors import CnosError
 from cnos_runtime.matching import object_scores
-from cnos_runtime.pack import load_pack
 from cnos_runtime.preprocess import crop_proposals
 from cnos_runtime.proposals import Proposals, build_proposer
 from cnos_runtime.results import detection_entries
@@ -23,29 +20,8 @@ SAM6D = SegmenterConfig(scoring="sam6d")
 
 
 @pytest.fixture(scope="module")
-def lite0():
-    return build_descriptor("efficientnet_lite0")
-
-
-@pytest.fixture(scope="module")
-def bank(tmp_path_factory, lite0):
-    return build_bank(load_pack(write_pack(tmp_path_factory.mktemp("pack") / "pack", obj_ids=OBJ_IDS)), lite0,
-                      progress=False)
-
-
-@pytest.fixture(scope="module")
 def scene_proposals():
     return build_proposer("classical")(scene()[0])
-K = np.array([[200.0, 0.0, 120.0], [0.0, 200.0, 90.0], [0.0, 0.0, 1.0]])
-
-
-def scene_depth():
-    """The table at 600 mm, the two objects at 500 mm."""
-    image, truth = scene()
-    depth = np.full(image.shape[:2], 600.0, np.float32)
-    for mask in truth.values():
-        depth[mask] = 500.0
-    return depth
 
 
 class RecordingProposer:

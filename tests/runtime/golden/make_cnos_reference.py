@@ -1,11 +1,11 @@
 """Writes cnos_reference.json: what the CNOS reference code itself computes on the input of
-tests/runtime/cnos_reference_inputs.py.
+tests/helpers/cnos_reference_inputs.py.
 
 Run with the reference checkout (nv-nguyen/cnos @bfa5a25) on the path, in a scratch venv that has its
 dependencies (pytorch_lightning, ruamel.yaml), never in the project:
 
     git -C CNOS_MIRROR archive bfa5a25 src segment_anything | tar -x -C /tmp/cnos_ref
-    PYTHONPATH=/tmp/cnos_ref:tests/runtime /tmp/cnosref-venv/bin/python \
+    PYTHONPATH=/tmp/cnos_ref:tests /tmp/cnosref-venv/bin/python \
         tests/runtime/golden/make_cnos_reference.py
 
 It runs the reference's own steps of `CNOS.test_step` on that input: the image round trip
@@ -25,7 +25,7 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 import torchvision.transforms as T
-from cnos_reference_inputs import OBJ_IDS, PooledProjection, scene, templates
+from helpers.cnos_reference_inputs import OBJ_IDS, PooledProjection, scene, templates
 from PIL import Image
 from segment_anything.utils.amg import batched_mask_to_box
 from src.model.detector import CNOS

@@ -8,8 +8,9 @@ import numpy as np
 import OpenEXR
 import trimesh
 from PIL import Image
-from raster import project
 from scipy.spatial import cKDTree
+
+from helpers.raster import project
 
 # A model whose three vertices lie on a line: it passes the file checks and fails on import (no surface).
 FLAT_PLY = b"""ply

@@ -8,7 +8,6 @@ import pytest
 import trimesh
 
 from blender_addon.core.errors import InputError
-from blender_addon.scenes.cli import main as scene_cli
 from blender_addon.scenes.placement import (
     PlacementModel,
     place_on_table,
@@ -68,14 +67,6 @@ def test_bad_spec_names_the_file_and_the_problem(tmp_path, body, problem):
     message = str(caught.value)
     assert message.startswith(str(path.resolve()))
     assert re.search(problem, message), message
-
-
-def test_command_line_reports_a_bad_spec_in_one_line(tmp_path, capsys):
-    path = spec_file(tmp_path, '[[objects]]\nobj_id = 1\nmodel = "missing.ply"\n')
-    assert scene_cli([str(path), "--out", str(tmp_path / "out")]) == 2
-    error = capsys.readouterr().err.strip()
-    assert error.startswith("cnos-render-scene: error: ") and str(path.resolve()) in error and "missing.ply" in error
-    assert not (tmp_path / "out").exists()
 
 
 def mesh_arrays(name):

@@ -101,12 +101,3 @@ def edit_manifest(root: Path, edit) -> None:
     edit(manifest)
     path.write_text(json.dumps(manifest))
 
-
-def write_lite0_bank(folder: Path, obj_ids) -> Path:
-    """A pack of `obj_ids` in `folder` and its EfficientNet-Lite0 bank, made with `cnos bank`."""
-    from cnos_runtime.cli import main
-
-    out = folder / "lite0.safetensors"
-    assert main(["bank", str(write_pack(folder / "pack", obj_ids=obj_ids)), "--descriptor", "efficientnet_lite0",
-                 "--out", str(out)]) == 0
-    return out
