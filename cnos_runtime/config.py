@@ -1,5 +1,5 @@
 """Typed configurations of the segmentation pipeline with the CNOS reference defaults: crops, proposers,
-matching and the Segmenter, one dataclass per concern (see shared/design/architecture.md).
+matching and the Segmenter, one dataclass per concern (docs/architecture.md).
 
 Also the configuration of template packs made from train_pbr (`PbrTemplateConfig`, here so that the CLI's
 parser imports no OpenCV); the evaluation keeps its beside its code (`evaluation.EvaluationConfig`,
@@ -290,12 +290,25 @@ class PbrTemplateConfig:
 
 @dataclass(frozen=True)
 class OverlayConfig:
-    """Which detections an overlay draws: those scoring >= `score_threshold`, or, when `top_per_object` is
-    set, the best `top_per_object` of each object whatever their score."""
+    """Which detections an overlay draws (the results file keeps them all).
 
-    score_threshold: float = 0.5
+    By default, those scoring at least `relative_threshold` times the image's best score: scores of every
+    descriptor and scoring fit, whatever their range. `score_threshold` draws those at or above a fixed score
+    instead, and `top_per_object` the best N of each object whatever their score. In every case a detection
+    whose mask lies more than `max_overlap` under better detections already drawn is left out, so one region
+    carries one label.
+    """
+
+    relative_threshold: float = 0.9
+    score_threshold: float | None = None
     top_per_object: int | None = None
+    max_overlap: float = 0.5
 
     def __post_init__(self) -> None:
+        for name in ("relative_threshold", "max_overlap"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise CnosError(f"OverlayConfig.{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.score_threshold is not None and self.top_per_object is not None:
+            raise CnosError("OverlayConfig: give score_threshold or top_per_object, not both")
         if self.top_per_object is not None and self.top_per_object < 1:
             raise CnosError(f"OverlayConfig.top_per_object must be >= 1, got {self.top_per_object}")

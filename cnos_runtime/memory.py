@@ -5,9 +5,9 @@ chunks come from the heap, fragment it and are never returned: peak memory then 
 (measured: +250 MB for 500 proposals with chunks of 16). Fixed thresholds stop that: blocks of up to 16 MiB
 come from the heap and are reused chunk after chunk, larger ones are mapped and go back to the system on free,
 and up to 32 MiB of free heap is kept rather than trimmed. Measured (`benchmarks/runtime.py --only memory`):
-peak RSS for 500 vs 50 proposals 1.08x (EfficientNet-Lite0) and 1.07x (ViT-S). The 1 MiB threshold used before
-kept the peak as flat but mapped every activation afresh: its page faults made the descriptors 1.5x
-(EfficientNet-Lite0) and 1.2x (ViT-S) slower, most of it system time. At 64 MiB the peak grew 1.12x.
+peak RSS for 500 vs 50 proposals 1.08x (EfficientNet-Lite0) and 1.07x (ViT-S). A 1 MiB threshold keeps the
+peak as flat but maps every activation afresh: its page faults make the descriptors 1.5x (EfficientNet-Lite0)
+and 1.2x (ViT-S) slower, most of it system time. At 64 MiB the peak grows 1.12x.
 """
 
 from __future__ import annotations

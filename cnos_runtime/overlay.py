@@ -32,20 +32,40 @@ def text_scale(shape: tuple[int, ...]) -> float:
 
 
 def selected(detections, config: OverlayConfig = OverlayConfig()) -> np.ndarray:
-    """Indices of the detections to draw, lowest score first (so the best end on top)."""
+    """Indices of the detections to draw (see OverlayConfig), lowest score first (so the best end on top)."""
     scores = detections.scores.cpu().numpy()
     obj_ids = detections.obj_ids.cpu().numpy()
     order = np.argsort(-scores, kind="stable")
-    if config.top_per_object is None:
-        keep = order[scores[order] >= config.score_threshold]
-    else:
+    if config.top_per_object is not None:
         rank = np.zeros(len(order), np.int64)
         seen: dict[int, int] = {}
         for position, index in enumerate(order):
             rank[position] = seen.get(int(obj_ids[index]), 0)
             seen[int(obj_ids[index])] = rank[position] + 1
-        keep = order[rank < config.top_per_object]
-    return keep[::-1]
+        candidates = order[rank < config.top_per_object]
+    elif config.score_threshold is not None:
+        candidates = order[scores[order] >= config.score_threshold]
+    else:
+        best = scores[order[0]] if len(order) else 0.0
+        candidates = order[scores[order] >= config.relative_threshold * best]
+    return uncovered(detections.regions, candidates, config.max_overlap)[::-1]
+
+
+def uncovered(regions, order: np.ndarray, max_overlap: float) -> np.ndarray:
+    """The indices of `order` (best first) whose mask lies at most `max_overlap` under the masks of the
+    indices kept before it (MaskRegions `regions`, read from their crops)."""
+    if len(order) == 0:
+        return order
+    taken = np.zeros(regions.size, bool)
+    kept = []
+    for index in order:
+        crop, (x1, y1, x2, y2) = regions.crops[index].numpy(), regions.offsets[index].tolist()
+        area = int(crop.sum())
+        if area and (taken[y1:y2, x1:x2] & crop).sum() > max_overlap * area:
+            continue
+        taken[y1:y2, x1:x2] |= crop
+        kept.append(index)
+    return np.asarray(kept, dtype=np.int64)
 
 
 def draw_overlay(image: np.ndarray, detections, names: dict[int, str] | None = None,

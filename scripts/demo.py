@@ -1,8 +1,10 @@
 """The whole CNOS chain, offline: onboard the shipped assets, render a tabletop scene, bank, segment, evaluate.
 
 Each step is one of the project's commands, printed before it runs, so the demo doubles as a recipe.
-With `--descriptor dinov2_vitl14 --proposals sam` it runs the paper's models (their weights must be in the
-cache, or downloadable).
+It segments with the best chain that needs no downloaded weights: depth-based `rgbd` proposals, the bundled
+EfficientNet-Lite0 descriptor and SAM-6D's scoring (the rendered scene has depth). With
+`--descriptor dinov2_vitl14 --proposals sam --scoring cnos` it runs the paper's models (their weights must be
+in the cache, or downloadable).
 """
 
 from __future__ import annotations
@@ -38,14 +40,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scene-samples", type=int, default=32)
     parser.add_argument("--views", type=int, default=42)
     parser.add_argument("--descriptor", default="efficientnet_lite0")
-    parser.add_argument("--proposals", default="classical", choices=["classical", "sam", "fastsam", "gt"])
+    parser.add_argument("--proposals", default="rgbd", help="proposer (see `cnos infer-bop --help`)")
+    parser.add_argument("--scoring", default="sam6d", help="scoring (see `cnos infer-bop --help`)")
     parser.add_argument("--device", default="cpu")
     args = parser.parse_args(argv)
 
     out = args.out.resolve()
     dataset, pack, bank = out / "tabletop", out / "pack", out / f"bank_{args.descriptor}.safetensors"
     results_dir, vis_dir = out / "results", out / "overlays"
-    method = f"demo-{args.descriptor.replace('_', '')}-{args.proposals}"
+    method = f"demo-{args.descriptor.replace('_', '')}-{args.proposals}-{args.scoring}"
     objects = spec_objects(args.spec)
 
     run([str(BIN / "cnos-onboard"), *[str(model) for _, model in objects],
@@ -55,7 +58,8 @@ def main(argv: list[str] | None = None) -> int:
     run([str(BIN / "cnos"), "bank", str(pack), "--descriptor", args.descriptor, "--device", args.device,
          "--out", str(bank)])
     run([str(BIN / "cnos"), "infer-bop", str(dataset), "--bank", str(bank), "--proposals", args.proposals,
-         "--method", method, "--device", args.device, "--out", str(results_dir), "--vis", str(vis_dir)])
+         "--scoring", args.scoring, "--method", method, "--device", args.device, "--out", str(results_dir),
+         "--vis", str(vis_dir)])
     results = results_dir / f"{method}_{dataset.name}-test.json"
     run([str(BIN / "cnos"), "eval", str(results), "--dataset", str(dataset)])
 

@@ -129,7 +129,7 @@ def geometric_scores(points: torch.Tensor, rotations: torch.Tensor, masks: torch
     Where the rotated points are moved differs from SAM-6D, which puts the model's origin at the depth's
     mean. That mean is the middle of the surface the camera sees, so here, after a first placement of the
     points' centre there, the middle of the points the camera sees (`visible_side_centres`) is moved there:
-    the box no longer depends on where a model has its origin (the add-on's assets have it at the base)
+    the box does not depend on where a model has its origin (the add-on's assets have it at the base)
     nor grows because the visible surface is nearer than the object's middle. A flat, centred object facing
     the camera is placed the same way by both.
     """

@@ -6,7 +6,8 @@ import torch
 from PIL import Image
 
 from cnos_runtime.config import OverlayConfig
-from cnos_runtime.overlay import MASK_OPACITY, draw_overlay, object_colour, save_overlay
+from cnos_runtime.errors import CnosError
+from cnos_runtime.overlay import MASK_OPACITY, draw_overlay, object_colour, save_overlay, selected
 from cnos_runtime.segmenter import Detections
 
 
@@ -15,7 +16,7 @@ def two_detections():
     masks[0, 40:100, 20:70] = True
     masks[1, 40:100, 100:150] = True
     return Detections(masks=masks, boxes=torch.tensor([[20.0, 40, 70, 100], [100.0, 40, 150, 100]]),
-                      obj_ids=torch.tensor([1, 4]), scores=torch.tensor([0.87, 0.5]))
+                      obj_ids=torch.tensor([1, 4]), scores=torch.tensor([0.87, 0.8]))
 
 
 def test_masks_are_tinted_in_their_object_colour_and_outlined():
@@ -95,7 +96,7 @@ def label_height(overlay, detections, index):
 def test_overlays_draw_confident_detections_with_a_legend_at_any_size(size):
     image = np.full((*size, 3), 100, np.uint8)
     detections = scene_detections(*size)
-    overlay = draw_overlay(image, detections, {1: "ape", 2: "can", 5: "cat"})
+    overlay = draw_overlay(image, detections, {1: "ape", 2: "can", 5: "cat"}, OverlayConfig(score_threshold=0.5))
     drawn = [tinted(overlay, image, detections, index) for index in range(6)]
     assert drawn == [True, True, True, False, False, False]  # scores >= 0.5 only
     assert legend_rows(overlay) == [object_colour(1), object_colour(2), object_colour(5)]
@@ -108,7 +109,8 @@ def test_label_size_follows_the_image_size():
     heights = []
     for size in (small, large):
         detections = scene_detections(*size)
-        heights.append(label_height(draw_overlay(np.full((*size, 3), 100, np.uint8), detections), detections, 0))
+        heights.append(label_height(draw_overlay(np.full((*size, 3), 100, np.uint8), detections,
+                                                 config=OverlayConfig(score_threshold=0.5)), detections, 0))
     assert 3 <= heights[1] / heights[0] <= 8  # 6x the width; the small font sits at its 0.35 floor
 
 
@@ -121,3 +123,38 @@ def test_best_n_per_object_replaces_the_threshold():
     assert all(tinted(overlay, image, detections, index) for index in range(6))
     overlay = draw_overlay(image, detections, config=OverlayConfig(score_threshold=0.95))
     assert np.array_equal(overlay, image)  # nothing drawn, no legend
+
+
+@pytest.mark.parametrize("scale, offset", [(1.0, 0.0), (0.3, 0.0), (0.4, 0.55)])
+def test_the_default_draws_the_detections_near_the_best_whatever_the_score_range(scale, offset):
+    """Cosine scores of one descriptor sit in 0.5-0.85, another scoring's in 0.1-0.35: the same detections."""
+    image = np.full((240, 320, 3), 100, np.uint8)
+    detections = scene_detections(240, 320)
+    detections.scores = torch.tensor([0.9, 0.85, 0.88, 0.5, 0.2, 0.6]) * scale + offset
+    overlay = draw_overlay(image, detections)
+    assert [tinted(overlay, image, detections, index) for index in range(6)] == [True, True, True] + [False] * 3
+
+
+def test_a_region_carries_one_label():
+    """A worse detection lying mostly under a better one is not drawn; one that overlaps it a little is."""
+    masks = torch.zeros(3, 120, 160, dtype=torch.bool)
+    masks[0, 20:80, 20:80] = True
+    masks[1, 25:85, 25:85] = True  # 0.84 of it under mask 0
+    masks[2, 20:80, 70:130] = True  # 0.17 of it under mask 0
+    boxes = torch.tensor([[20.0, 20, 80, 80], [25.0, 25, 85, 85], [70.0, 20, 130, 80]])
+    detections = Detections(masks=masks, boxes=boxes, obj_ids=torch.tensor([1, 2, 3]),
+                            scores=torch.tensor([0.8, 0.79, 0.78]))
+    assert selected(detections).tolist() == [2, 0]  # lowest score first
+    assert selected(detections, OverlayConfig(max_overlap=1.0)).tolist() == [2, 1, 0]
+    assert selected(detections, OverlayConfig(top_per_object=1)).tolist() == [2, 0]
+
+
+@pytest.mark.parametrize("options, message", [
+    ({"relative_threshold": 1.5}, r"relative_threshold must be in \[0, 1\]"),
+    ({"max_overlap": -0.1}, r"max_overlap must be in \[0, 1\]"),
+    ({"score_threshold": 0.5, "top_per_object": 2}, "not both"),
+    ({"top_per_object": 0}, "top_per_object must be >= 1"),
+])
+def test_bad_overlay_settings_are_refused(options, message):
+    with pytest.raises(CnosError, match=message):
+        OverlayConfig(**options)
