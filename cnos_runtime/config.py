@@ -292,14 +292,15 @@ class PbrTemplateConfig:
 class OverlayConfig:
     """Which detections an overlay draws (the results file keeps them all).
 
-    By default, those scoring at least `relative_threshold` times the image's best score: scores of every
-    descriptor and scoring fit, whatever their range. `score_threshold` draws those at or above a fixed score
-    instead, and `top_per_object` the best N of each object whatever their score. In every case a detection
-    whose mask lies more than `max_overlap` under better detections already drawn is left out, so one region
-    carries one label.
+    By default, those in the upper part of the image's score range: a score of at least
+    low + `relative_threshold` x (high - low), low and high being the image's lowest and highest detection
+    scores. That suits every descriptor and scoring, whatever the range its scores fall in. `score_threshold`
+    draws those at or above a fixed score instead, and `top_per_object` the best N of each object whatever
+    their score. In every case a detection whose mask lies more than `max_overlap` under better detections
+    already drawn is left out, so one region carries one label.
     """
 
-    relative_threshold: float = 0.9
+    relative_threshold: float = 0.5
     score_threshold: float | None = None
     top_per_object: int | None = None
     max_overlap: float = 0.5

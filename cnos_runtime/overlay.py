@@ -46,8 +46,8 @@ def selected(detections, config: OverlayConfig = OverlayConfig()) -> np.ndarray:
     elif config.score_threshold is not None:
         candidates = order[scores[order] >= config.score_threshold]
     else:
-        best = scores[order[0]] if len(order) else 0.0
-        candidates = order[scores[order] >= config.relative_threshold * best]
+        low, high = (scores.min(), scores.max()) if len(scores) else (0.0, 0.0)
+        candidates = order[scores[order] >= low + config.relative_threshold * (high - low)]
     return uncovered(detections.regions, candidates, config.max_overlap)[::-1]
 
 

@@ -53,8 +53,8 @@ def add_segmenter_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vis", type=Path, help="folder for one overlay PNG per image")
     drawn = parser.add_mutually_exclusive_group()
     drawn.add_argument("--vis-threshold", type=float,
-                       help="overlays draw detections scoring at least this (default: at least "
-                            f"{OverlayConfig().relative_threshold} x the image's best score; the results keep all)")
+                       help="overlays draw detections scoring at least this (default: those in the upper half "
+                            "of the image's score range; the results keep all)")
     drawn.add_argument("--vis-top", type=int, help="overlays draw the best N detections per object instead")
     parser.add_argument("--verbose", action="store_true", help="print per-image stage timings (and traces on errors)")
 
@@ -76,8 +76,8 @@ def segmenter_from_args(args: argparse.Namespace, bank: Bank, proposer_config=No
 
 
 def overlay_from_args(args: argparse.Namespace) -> OverlayConfig:
-    """What the overlays draw: --vis-top N per object, scores >= --vis-threshold, or by default those near the
-    image's best score."""
+    """What the overlays draw: --vis-top N per object, scores >= --vis-threshold, or by default the upper half
+    of each image's score range."""
     return OverlayConfig(score_threshold=args.vis_threshold, top_per_object=args.vis_top)
 
 

@@ -10,6 +10,8 @@ from cnos_runtime.errors import CnosError
 from cnos_runtime.overlay import MASK_OPACITY, draw_overlay, object_colour, save_overlay, selected
 from cnos_runtime.segmenter import Detections
 
+EVERY = OverlayConfig(score_threshold=0.0)
+
 
 def two_detections():
     masks = torch.zeros(2, 120, 160, dtype=torch.bool)
@@ -22,7 +24,7 @@ def two_detections():
 def test_masks_are_tinted_in_their_object_colour_and_outlined():
     image = np.full((120, 160, 3), 100, np.uint8)
     detections = two_detections()
-    overlay = draw_overlay(image, detections)
+    overlay = draw_overlay(image, detections, config=EVERY)
     assert overlay.shape == image.shape and overlay.dtype == np.uint8
     for index, (row, col) in enumerate([(80, 45), (80, 125)]):
         expected = (1 - MASK_OPACITY) * 100 + MASK_OPACITY * np.array(object_colour(int(detections.obj_ids[index])))
@@ -34,7 +36,7 @@ def test_masks_are_tinted_in_their_object_colour_and_outlined():
 
 def test_label_is_drawn_above_the_box():
     image = np.full((120, 160, 3), 100, np.uint8)
-    overlay = draw_overlay(image, two_detections())
+    overlay = draw_overlay(image, two_detections(), config=EVERY)
     label_band = overlay[25:39, 20:70]
     assert (label_band != 100).any(axis=-1).mean() > 0.3  # the filled label box "obj 1 0.87"
 
@@ -48,8 +50,9 @@ def test_no_detections_leaves_the_image_unchanged():
 
 def test_save_writes_a_png_atomically(tmp_path):
     image = np.full((120, 160, 3), 100, np.uint8)
-    path = save_overlay(tmp_path / "vis" / "000001.png", image, two_detections())
-    assert np.array_equal(np.asarray(Image.open(path).convert("RGB")), draw_overlay(image, two_detections()))
+    path = save_overlay(tmp_path / "vis" / "000001.png", image, two_detections(), config=EVERY)
+    assert np.array_equal(np.asarray(Image.open(path).convert("RGB")), draw_overlay(image, two_detections(),
+                                                                                     config=EVERY))
     assert [p.name for p in path.parent.iterdir()] == ["000001.png"]
 
 
@@ -126,11 +129,11 @@ def test_best_n_per_object_replaces_the_threshold():
 
 
 @pytest.mark.parametrize("scale, offset", [(1.0, 0.0), (0.3, 0.0), (0.4, 0.55)])
-def test_the_default_draws_the_detections_near_the_best_whatever_the_score_range(scale, offset):
+def test_the_default_draws_the_upper_half_of_the_score_range_whatever_the_range(scale, offset):
     """Cosine scores of one descriptor sit in 0.5-0.85, another scoring's in 0.1-0.35: the same detections."""
     image = np.full((240, 320, 3), 100, np.uint8)
     detections = scene_detections(240, 320)
-    detections.scores = torch.tensor([0.9, 0.85, 0.88, 0.5, 0.2, 0.6]) * scale + offset
+    detections.scores = torch.tensor([0.9, 0.85, 0.88, 0.5, 0.2, 0.45]) * scale + offset
     overlay = draw_overlay(image, detections)
     assert [tinted(overlay, image, detections, index) for index in range(6)] == [True, True, True] + [False] * 3
 
@@ -144,8 +147,8 @@ def test_a_region_carries_one_label():
     boxes = torch.tensor([[20.0, 20, 80, 80], [25.0, 25, 85, 85], [70.0, 20, 130, 80]])
     detections = Detections(masks=masks, boxes=boxes, obj_ids=torch.tensor([1, 2, 3]),
                             scores=torch.tensor([0.8, 0.79, 0.78]))
-    assert selected(detections).tolist() == [2, 0]  # lowest score first
-    assert selected(detections, OverlayConfig(max_overlap=1.0)).tolist() == [2, 1, 0]
+    assert selected(detections, EVERY).tolist() == [2, 0]  # lowest score first
+    assert selected(detections, OverlayConfig(score_threshold=0.0, max_overlap=1.0)).tolist() == [2, 1, 0]
     assert selected(detections, OverlayConfig(top_per_object=1)).tolist() == [2, 0]
 
 
@@ -158,3 +161,15 @@ def test_a_region_carries_one_label():
 def test_bad_overlay_settings_are_refused(options, message):
     with pytest.raises(CnosError, match=message):
         OverlayConfig(**options)
+
+
+def test_the_command_line_takes_a_threshold_or_a_count_not_both(capsys):
+    from cnos_runtime.cli import build_parser
+    from cnos_runtime.commands.common import overlay_from_args
+
+    base = ["segment", "a.png", "--bank", "b.safetensors", "--out", "o.json", "--vis", "vis"]
+    assert overlay_from_args(build_parser().parse_args(base)) == OverlayConfig()
+    assert overlay_from_args(build_parser().parse_args([*base, "--vis-top", "2"])) == OverlayConfig(top_per_object=2)
+    with pytest.raises(SystemExit) as stopped:
+        build_parser().parse_args([*base, "--vis-threshold", "0.5", "--vis-top", "2"])
+    assert stopped.value.code == 2 and "not allowed with argument" in capsys.readouterr().err
