@@ -43,6 +43,7 @@ def test_a_thin_mask_that_downsampling_skips_is_dropped_as_masks_to_size_drops_i
     assert len(expected) == 1 and len(proposals) == 1 and torch.equal(proposals.masks, expected.masks)
 
 
+@pytest.mark.slow  # a 48 MP image through the proposal masks: minutes of CPU
 def test_proposals_of_a_48_megapixel_image_take_memory_in_proportion_to_their_objects():
     size = (6000, 8000)
     small = blob_masks(200, 480, 640, seed=1)
