@@ -10,14 +10,11 @@ set, AR_VSD 5.6e-4 apart; none on the real depth image).
 """
 
 import json
-import sys
 from pathlib import Path
 
+import helpers.pose_eval_dataset as ped  # noqa: E402
 import numpy as np
 import pytest
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import pose_eval_dataset as ped  # noqa: E402
 
 from cnos_runtime.cli import main  # noqa: E402
 

@@ -3,17 +3,11 @@ matching rules, bad input (one-line error, nothing written), and LM-O dev (real,
 
 import json
 import shutil
-import sys
-from pathlib import Path
 
+import helpers.pose_eval_dataset as ped  # noqa: E402
 import numpy as np
 import pytest
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import pose_eval_dataset as ped  # noqa: E402
-from raster import iou, rasterise_depth  # noqa: E402
+from helpers.raster import iou, rasterise_depth  # noqa: E402
 
 from cnos_runtime import bop_io, pose_errors  # noqa: E402
 from cnos_runtime.cli import main  # noqa: E402
