@@ -15,6 +15,7 @@ COMMANDS = {
     "pbr-templates": "pbr_templates",
     "infer-bop": "infer_bop",
     "eval": "evaluate",
+    "train-proposer": "train_proposer",
 }
 
 

@@ -79,6 +79,17 @@ def _table(scene, spec: SceneSpec):
         checker.inputs["Color2"].default_value = (*spec.table.pattern_color, 1.0)
         links.new(coords.outputs["Generated"], checker.inputs["Vector"])
         links.new(checker.outputs["Color"], bsdf.inputs["Base Color"])
+    elif spec.table.pattern == "texture":
+        coords, mapping = nodes.new("ShaderNodeTexCoord"), nodes.new("ShaderNodeMapping")
+        texture = nodes.new("ShaderNodeTexImage")
+        try:
+            texture.image = bpy.data.images.load(spec.table.texture, check_existing=True)
+        except RuntimeError as error:
+            raise InputError(f"cannot read table.texture {spec.table.texture} ({error})") from None
+        mapping.inputs["Scale"].default_value = (spec.table.pattern_scale,) * 3
+        links.new(coords.outputs["Generated"], mapping.inputs["Vector"])
+        links.new(mapping.outputs["Vector"], texture.inputs["Vector"])
+        links.new(texture.outputs["Color"], bsdf.inputs["Base Color"])
     else:
         bsdf.inputs["Base Color"].default_value = (*spec.table.color, 1.0)
     mesh.materials.append(material)
@@ -107,9 +118,10 @@ def build_scene(spec: SceneSpec, threads: int = 0) -> BuiltScene:
                                                seed=spec.seed, threads=threads))
     scene.render.film_transparent = False  # the world and the table are the background here
     _world(scene, spec)
-    built = BuiltScene(scene=scene, instances=[], table=_table(scene, spec), models={},
+    built = BuiltScene(scene=scene, instances=[], table=None, models={},
                        K=derived_intrinsics(spec), width=width, height=height)
     try:
+        built.table = _table(scene, spec)
         for entry in (*spec.objects, *spec.distractors):
             _add_instances(built, entry, spec.placement.orientation)
     except InputError as error:

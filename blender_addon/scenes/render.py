@@ -121,6 +121,11 @@ def render_image(built: BuiltScene, spec: SceneSpec, sampler: SceneSampler, im_i
     K_canvas[:2, 2] += (width, height)
     masks_all, silhouettes = [], []
     for inst in built.targets:
+        if not spec.render.amodal_masks:
+            masks_all.append(view.object_index == inst.pass_index)
+            silhouettes.append(np.zeros((3 * height, 3 * width), dtype=bool))
+            silhouettes[-1][height:2 * height, width:2 * width] = masks_all[-1]
+            continue
         with _mask_only_render(built, inst):
             alone = render_view(built.scene, cam_world_m, K_canvas, 3 * width, 3 * height, object_index=True)
         silhouettes.append(alone.object_index == inst.pass_index)
@@ -141,7 +146,8 @@ def render_info(spec: SceneSpec, blender_version: str) -> dict:
     """What render_info.json records about the render."""
     return {"spec": str(spec.path), "name": spec.name, "split": spec.split, "scene_id": spec.scene_id,
             "images": spec.render.images, "samples": spec.render.samples, "seed": spec.seed,
-            "resolution": list(spec.render.resolution), "blender": blender_version}
+            "resolution": list(spec.render.resolution), "amodal_masks": spec.render.amodal_masks,
+            "blender": blender_version}
 
 
 def render_scene_steps(spec: SceneSpec, out_dir) -> Generator[Progress, None, Path]:

@@ -19,7 +19,7 @@ from ..core.errors import InputError
 SPLITS = ("test", "train_pbr")
 IMAGE_FORMATS = ("auto", "png", "jpg")  # auto: .jpg for train_pbr (as BlenderProc writes it), .png otherwise
 ORIENTATIONS = ("upright", "stable", "random")
-TABLE_PATTERNS = ("plain", "checker")
+TABLE_PATTERNS = ("plain", "checker", "texture")
 
 
 @dataclass(frozen=True)
@@ -32,6 +32,8 @@ class RenderSpec:
     denoise: bool = True
     depth_scale: float = 0.1  # BOP: depth_mm = png_value * depth_scale
     image_format: str = "auto"  # one of IMAGE_FORMATS; JPEG at quality 95 as BOP's train_pbr
+    amodal_masks: bool = True  # False: no per-instance amodal renders (training data for a segmenter):
+    # mask/ then repeats mask_visib and scene_gt_info counts only the visible pixels (visib_fract 1)
 
 
 @dataclass(frozen=True)
@@ -55,7 +57,8 @@ class TableSpec:
     color: tuple[float, float, float] = (0.45, 0.33, 0.22)
     pattern: str = "plain"
     pattern_color: tuple[float, float, float] = (0.6, 0.6, 0.6)
-    pattern_scale: float = 8.0  # checker cells per table side
+    pattern_scale: float = 8.0  # checker cells (or texture repeats) per table side
+    texture: str = ""  # pattern "texture": an image file (relative to the spec) tiled over the table
     roughness: float = 0.6
     background_color: tuple[float, float, float] = (0.7, 0.72, 0.75)
     background_strength: tuple[float, float] = (0.15, 0.5)
@@ -161,7 +164,7 @@ def load_scene_spec(path: str | Path) -> SceneSpec:
         seed=_int(path, "seed", data.get("seed", 0), minimum=0),
         render=_section(path, "render", data, RenderSpec),
         camera=_section(path, "camera", data, CameraSpec),
-        table=_section(path, "table", data, TableSpec),
+        table=_table_section(path, data),
         lighting=_section(path, "lighting", data, LightingSpec),
         placement=_section(path, "placement", data, PlacementSpec),
     )
@@ -238,6 +241,21 @@ def _section(path: Path, name: str, data: dict, cls):
         else:
             values[key] = _coerce(path, f"{name}.{key}", value, default)
     return cls(**values)
+
+
+def _table_section(path: Path, data: dict) -> TableSpec:
+    """[table], its texture resolved against the spec's folder and required to exist for pattern "texture"."""
+    table = _section(path, "table", data, TableSpec)
+    if table.pattern != "texture":
+        if table.texture:
+            raise InputError(f"{path}: 'table.texture' needs table.pattern = \"texture\"")
+        return table
+    if not table.texture:
+        raise InputError(f"{path}: table.pattern \"texture\" needs 'table.texture', an image file")
+    texture = (path.parent / table.texture).resolve()
+    if not texture.is_file():
+        raise InputError(f"{path}: 'table.texture' file not found: {texture}")
+    return dataclasses.replace(table, texture=str(texture))
 
 
 def _intrinsics(path: Path, value: Any) -> tuple[tuple[float, ...], ...]:

@@ -1,0 +1,1 @@
+"""Training the learned proposer (`cnos train-proposer`) on datasets rendered by `cnos-render-scene`."""
