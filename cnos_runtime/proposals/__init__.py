@@ -26,6 +26,7 @@ PROPOSERS = {
     "sam2": lazy_builder(f"{__name__}.sam2", "build_sam2_proposer"),
     "fastsam": lazy_builder(f"{__name__}.fastsam", "build_fastsam_proposer"),
     "classical": lazy_builder(f"{__name__}.classical", "build_classical_proposer"),
+    "learned": lazy_builder(f"{__name__}.learned", "build_learned_proposer"),
     "rgbd": lazy_builder(f"{__name__}.rgbd", "build_rgbd_proposer"),
     "rgbd+classical": lazy_builder(f"{__name__}.union", "build_rgbd_classical_proposer"),
     "gt": lazy_builder(f"{__name__}.gt", "build_gt_proposer"),

@@ -50,24 +50,21 @@ class LearnedConfig:
 
 
 def load_proposer_net(weights: str | Path | None = None) -> tuple[ProposerNet, str]:
-    """The network with the shipped weights (sha256 checked) or a safetensors file; (net in eval mode, sha256)."""
-    from safetensors.torch import load_file
-
-    from ..weights import SHIPPED, sha256_file
+    """The network with the shipped weights (sha256 checked against `weights.SHIPPED`) or those of a
+    safetensors file; (the network in eval mode, the file's sha256)."""
+    from ..weights import SHIPPED, load_state_dict_safely, sha256_file
 
     path = Path(weights) if weights is not None else WEIGHTS_FILE
     if not path.is_file():
         raise CnosError(f"{path}: learned proposer weights not found")
     digest = sha256_file(path)
     if weights is None and digest != SHIPPED[path.name]:
-        raise CnosError(f"{path}: sha256 {digest} is not the shipped weights' {SHIPPED[path.name]}")
-    try:
-        state = load_file(str(path))
-    except Exception as error:  # safetensors raises its own error types for a damaged file
-        raise CnosError(f"{path}: not a safetensors file ({error})") from None
+        raise CnosError(f"{path}: sha256 {digest} is not the shipped weights' {SHIPPED[path.name]}; "
+                        "reinstall the package")
+    state = load_state_dict_safely(path)
     net = ProposerNet()
     try:
-        net.load_state_dict({k: v.float() for k, v in state.items()}, strict=True)
+        net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()}, strict=True)
     except RuntimeError as error:
         raise CnosError(f"{path}: weights do not fit the learned proposer: "
                         f"{' '.join(str(error).split())[:300]}") from None
@@ -77,13 +74,14 @@ def load_proposer_net(weights: str | Path | None = None) -> tuple[ProposerNet, s
 def predict(net: ProposerNet, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Foreground and interior-distance probabilities [h, w] at half the image's resolution (uint8 RGB in)."""
     height, width = image.shape[:2]
-    x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float() / 255.0
+    device = next(net.parameters()).device
+    x = torch.from_numpy(np.ascontiguousarray(image)).to(device).permute(2, 0, 1)[None].float() / 255.0
     pad_h, pad_w = -height % MULTIPLE, -width % MULTIPLE
     x = F.pad(x, (0, pad_w, 0, pad_h), mode="replicate")
     with torch.inference_mode():
         logits = net(x)
         logits = F.interpolate(logits, scale_factor=2, mode="bilinear", align_corners=False)
-    probabilities = torch.sigmoid(logits[0, :, :(height + 1) // 2, :(width + 1) // 2]).numpy()
+    probabilities = torch.sigmoid(logits[0, :, :(height + 1) // 2, :(width + 1) // 2]).cpu().numpy()
     return probabilities[0], probabilities[1]
 
 
@@ -161,8 +159,6 @@ class LearnedProposer:
 
 
 def build_learned_proposer(weights=None, device: str = "cpu", config: LearnedConfig | None = None):
-    """The shipped learned proposer (or `weights`, a safetensors file of the same network); CPU only."""
-    if device != "cpu":
-        raise CnosError(f"the learned proposer runs on the CPU, got device {device!r}")
+    """The shipped learned proposer (or `weights`, a safetensors file of the same network) on `device`."""
     net, digest = load_proposer_net(weights)
-    return LearnedProposer(net, digest, config or LearnedConfig())
+    return LearnedProposer(net.to(device), digest, config or LearnedConfig())

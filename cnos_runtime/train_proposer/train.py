@@ -304,7 +304,8 @@ def train(roots: list[Path], out: Path, config: TrainConfig, resume: bool = Fals
     start_wall, start_cpu = time.time(), time.process_time()
     print(f"{len(split.train)} training and {len(split.val)} validation images; filling the feature cache",
           file=sys.stderr)
-    cache.add([source.sample() for _ in range(config.warm_cache)], rng)
+    for first in range(0, config.warm_cache, 16):  # in chunks: bounded memory for the early features
+        cache.add([source.sample() for _ in range(min(16, config.warm_cache - first))], rng)
     progress = tqdm(total=config.steps, initial=step, desc="train-proposer", unit="step")
     seconds = lambda: seconds_before + time.time() - start_wall  # noqa: E731
     try:

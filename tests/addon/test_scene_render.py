@@ -428,3 +428,47 @@ def test_train_pbr_images_are_jpeg_at_quality_95_or_png(tmp_path, image_format):
     assert pixels.std() > 5
     assert not (out / "test_targets_bop19.json").exists()
     assert (out / "train_pbr" / "000000" / "scene_gt_coco.json").is_file()
+
+
+def test_textured_table_and_no_amodal_renders_for_training_data(tmp_path):
+    """A `texture` table shows its image; with amodal_masks = false mask/ repeats mask_visib and a GLB with
+    its own PBR material (as the proposer's procedural objects) is rendered with its material."""
+    stripes = np.zeros((64, 64, 3), np.uint8)
+    stripes[:, ::8] = (255, 40, 40)
+    Image.fromarray(stripes).save(tmp_path / "table.png")
+    box = trimesh.creation.box(extents=(0.08, 0.08, 0.08))
+    box.visual = trimesh.visual.TextureVisuals(
+        uv=box.vertices[:, :2] * 10, material=trimesh.visual.material.PBRMaterial(
+            baseColorTexture=Image.fromarray(np.full((8, 8, 3), (30, 200, 30), np.uint8)), roughnessFactor=0.5))
+    box.export(tmp_path / "box.glb")
+    text = """
+split = "train_pbr"
+[render]
+images = 1
+resolution = [64, 48]
+samples = 2
+denoise = false
+amodal_masks = false
+[camera]
+distance = [500.0, 500.0]
+elevation = [80.0, 80.0]
+[table]
+pattern = "texture"
+texture = "table.png"
+pattern_scale = 4.0
+[[objects]]
+obj_id = 1
+model = "box.glb"
+units = "m"
+"""
+    out = tmp_path / "out"
+    assert scene_cli([str(write_spec(tmp_path, text)), "--out", str(out)]) == 0
+    folder = out / "train_pbr" / "000000"
+    rgb = np.asarray(Image.open(folder / "rgb" / "000000.jpg")).astype(int)
+    visib = np.asarray(Image.open(folder / "mask_visib" / "000000_000000.png")) > 127
+    assert ((np.asarray(Image.open(folder / "mask" / "000000_000000.png")) > 127) == visib).all()
+    assert 20 < visib.sum() < visib.size / 2
+    box_colour, table = rgb[visib].mean(axis=0), rgb[~visib]
+    assert box_colour[1] > box_colour[0] + 30  # green: the GLB's own material
+    assert table[:, 0].std() > 10  # the stripes of the table texture
+    assert json.loads((out / "render_info.json").read_text())["amodal_masks"] is False

@@ -134,3 +134,22 @@ def test_assets_are_small_distinct_and_in_mm():
         size = np.ptp(trimesh.load(path, process=False).vertices, axis=0).max()
         assert 60.0 <= size <= 200.0, (path.name, size)
     assert min(kinds.values()) >= 2, kinds
+
+
+@pytest.mark.parametrize("table, problem", [
+    ('pattern = "texture"\n', r"table.pattern \"texture\" needs 'table.texture'"),
+    ('pattern = "texture"\ntexture = "missing.png"\n', r"'table.texture' file not found: .*missing.png"),
+    ('texture = "t.png"\n', r"'table.texture' needs table.pattern = \"texture\""),
+])
+def test_table_texture_needs_its_pattern_and_file(tmp_path, table, problem):
+    (tmp_path / "t.png").write_bytes(b"")
+    path = spec_file(tmp_path, GOOD_OBJECT + "[table]\n" + table)
+    with pytest.raises(InputError, match=problem):
+        load_scene_spec(path)
+
+
+def test_table_texture_resolves_against_the_spec_and_amodal_masks_parse(tmp_path):
+    (tmp_path / "t.png").write_bytes(b"")
+    spec = load_scene_spec(spec_file(tmp_path, GOOD_OBJECT + '[table]\npattern = "texture"\ntexture = "t.png"\n'
+                                     "[render]\namodal_masks = false\n"))
+    assert spec.table.texture == str((tmp_path / "t.png").resolve()) and spec.render.amodal_masks is False
