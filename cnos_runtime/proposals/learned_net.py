@@ -1,8 +1,8 @@
 """The learned proposer's network: the EfficientNet-Lite0 encoder with a light feature-pyramid decoder.
 
-The encoder is split where training stops: `early` (stem and the stride 2-8 blocks, kept at their ImageNet
-weights while training, so its features can be computed once per training image) and `late` (the stride 16
-and 32 blocks) with the decoder, trained.
+The encoder is split where training stops: `early` (stem and the stride 2-16 blocks, kept at their ImageNet
+weights while training, so its features can be computed once per training image) and `late` (the stride 32
+blocks) with the decoder, trained.
 
 Input: RGB in [0, 1], [N, 3, H, W] with H and W multiples of 32. Output at stride 4, [N, 2, H/4, W/4]:
 channel 0 the foreground logit (any object), channel 1 the logit of the instance's normalised interior
@@ -18,7 +18,7 @@ from efficientnet_lite_pytorch import EfficientNet
 from torch import nn
 
 STRIDES = (4, 8, 16, 32)  # the encoder levels the decoder reads
-EARLY_STRIDES = (4, 8)  # levels from the frozen early encoder
+EARLY_STRIDES = (4, 8, 16)  # levels from the frozen early encoder
 DECODER_CHANNELS = 64  # strides 8-32
 FINE_CHANNELS = 32  # stride 4 and the head
 OUTPUTS = 2  # foreground, interior distance
@@ -61,7 +61,7 @@ class ProposerNet(nn.Module):
         return strides
 
     def early(self, x: torch.Tensor) -> list[torch.Tensor]:
-        """The frozen part: the stride-4 and stride-8 feature maps of RGB [N, 3, H, W] in [0, 1]."""
+        """The frozen part: the stride 4, 8 and 16 feature maps of RGB [N, 3, H, W] in [0, 1]."""
         size = x.shape[-1]
         by_stride = {}
         x = self.stem((x - LITE_MEAN) / LITE_STD)
@@ -70,11 +70,11 @@ class ProposerNet(nn.Module):
             by_stride[size // x.shape[-1]] = x
         return [by_stride[s] for s in EARLY_STRIDES]
 
-    def late(self, f4: torch.Tensor, f8: torch.Tensor) -> torch.Tensor:
+    def late(self, f4: torch.Tensor, f8: torch.Tensor, f16: torch.Tensor) -> torch.Tensor:
         """The trained part: the logits [N, 2, H/4, W/4] from the early features."""
-        size = f8.shape[-1] * 8
-        by_stride = {8: f8}
-        x = f8
+        size = f16.shape[-1] * 16
+        by_stride = {8: f8, 16: f16}
+        x = f16
         for block in self.blocks[self.early_blocks:]:
             x = block(x)
             by_stride[size // x.shape[-1]] = x

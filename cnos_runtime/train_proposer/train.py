@@ -1,10 +1,10 @@
 """Train the learned proposer on rendered datasets: seeded, resumable, Ctrl-C safe, with a loss curve.
 
-The early encoder (stem and stride 2-8 blocks of EfficientNet-Lite0) keeps its ImageNet weights, so each
+The early encoder (stem and stride 2-16 blocks of EfficientNet-Lite0) keeps its ImageNet weights, so each
 training sample's early features are computed once: samples (copy-paste, random crop and zoom, sensor
 effects) are drawn into a feature cache, a few new ones per step replacing random old ones, and each step
-trains the late encoder and the decoder on a batch from the cache. That makes a step about a fifth of a full
-forward-backward pass on a CPU.
+trains the late encoder (stride 32) and the decoder on a batch from the cache: a step costs about a tenth of a
+full forward-backward pass on a CPU.
 
 Every `checkpoint_every` steps (and on Ctrl-C) OUT/checkpoint.pt holds the network, the optimiser, the step and
 the loss log; `--resume` continues from it (the feature cache is refilled). OUT/loss_curve.png and
@@ -115,26 +115,26 @@ class FeatureCache:
     def __init__(self, net: ProposerNet, capacity: int, crop: tuple[int, int]):
         self.net, self.capacity, self.filled = net, capacity, 0
         with torch.no_grad():
-            f4, f8 = net.early(torch.zeros(1, 3, *crop))
-        self.f4 = torch.zeros((capacity, *f4.shape[1:]), dtype=torch.float16)
-        self.f8 = torch.zeros((capacity, *f8.shape[1:]), dtype=torch.float16)
+            shapes = [f.shape[1:] for f in net.early(torch.zeros(1, 3, *crop))]
+        self.features = [torch.zeros((capacity, *shape), dtype=torch.float16) for shape in shapes]
         self.targets = torch.zeros((capacity, 2, crop[0] // 4, crop[1] // 4), dtype=torch.float16)
 
     def add(self, samples: list[tuple[np.ndarray, np.ndarray]], rng: np.random.Generator) -> None:
         rgb = torch.from_numpy(np.stack([s[0] for s in samples])).permute(0, 3, 1, 2).float() / 255.0
         with torch.no_grad():
-            f4, f8 = self.net.early(rgb)
+            features = self.net.early(rgb)
         for index, (_, target) in enumerate(samples):
             if self.filled < self.capacity:
                 slot, self.filled = self.filled, self.filled + 1
             else:
                 slot = int(rng.integers(self.capacity))
-            self.f4[slot], self.f8[slot] = f4[index].half(), f8[index].half()
+            for stored, computed in zip(self.features, features, strict=True):
+                stored[slot] = computed[index].half()
             self.targets[slot] = torch.from_numpy(target).half()
 
     def batch(self, size: int, rng: np.random.Generator):
         indices = torch.from_numpy(rng.integers(0, self.filled, size))
-        return self.f4[indices].float(), self.f8[indices].float(), self.targets[indices].float()
+        return [f[indices].float() for f in self.features], self.targets[indices].float()
 
 
 def loss_terms(logits: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -317,8 +317,8 @@ def train(roots: list[Path], out: Path, config: TrainConfig, resume: bool = Fals
             set_train_mode(net)
             for group in optimizer.param_groups:
                 group["lr"] = learning_rate(config, step, progress_of(config, step, seconds()))
-            f4, f8, target = cache.batch(config.batch, rng)
-            terms = loss_terms(net.late(f4, f8), target)
+            features, target = cache.batch(config.batch, rng)
+            terms = loss_terms(net.late(*features), target)
             loss = sum(terms.values())
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
