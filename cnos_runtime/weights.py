@@ -77,6 +77,12 @@ CHECKPOINTS = {
 PINNED_PICKLES = {CHECKPOINTS[name].sha256: CHECKPOINTS[name].filename for name in ("fastsam_x", "fastsam_s")}
 
 
+# Weights that ship inside the package (nothing to download): file name -> sha256, checked on every load.
+SHIPPED = {
+    "proposer_lite0.safetensors": "",  # cnos_runtime/proposals/weights/, how it was made beside it (.json)
+}
+
+
 def cache_dir() -> Path:
     """Where checkpoints are cached: $CNOS_HOME, else the user cache folder."""
     if os.environ.get("CNOS_HOME"):

@@ -34,11 +34,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=defaults.seed)
     parser.add_argument("--threads", type=int, default=defaults.threads, help="torch CPU threads")
     parser.add_argument("--resume", action="store_true", help="continue from RUN/checkpoint.pt")
+    parser.add_argument("--export-checkpoint", action="store_true",
+                        help="only write RUN/checkpoint.pt's weights as RUN/proposer_lite0.safetensors")
     parser.add_argument("--verbose", action="store_true", help="show the full trace on errors")
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..train_proposer.train import TrainConfig, train
+    from ..train_proposer.train import TrainConfig, export_checkpoint, train
+
+    if args.export_checkpoint:
+        print(export_checkpoint(args.out))
+        return 0
 
     config = TrainConfig(steps=args.steps, minutes=args.minutes, batch=args.batch, lr=args.lr, cache=args.cache,
                          warm_cache=args.warm_cache, val_every=args.val_every, val_images=args.val_images,

@@ -278,6 +278,21 @@ def save_checkpoint(path: Path, net, optimizer, step: int, seconds: float, log: 
                     "seconds": seconds, "log": json.dumps(log), "rng": json.dumps(rng.bit_generator.state)}, temp)
 
 
+def export_checkpoint(out: Path) -> Path:
+    """The weights of OUT/checkpoint.pt as OUT/proposer_lite0.safetensors (for a run stopped early)."""
+    checkpoint = out / "checkpoint.pt"
+    if not checkpoint.is_file():
+        raise CnosError(f"{checkpoint}: no checkpoint to export")
+    state = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    net = ProposerNet()
+    net.load_state_dict(state["model"])
+    log = json.loads(state["log"])
+    final = next((entry for entry in reversed(log) if "val_ap50" in entry), {})
+    return export_weights(net, out, {"command": " ".join(sys.argv), "commit": _git_commit(),
+                                     "steps": int(state["step"]), "seconds": round(float(state["seconds"])),
+                                     "exported_from": "checkpoint", **final})
+
+
 def train(roots: list[Path], out: Path, config: TrainConfig, resume: bool = False) -> dict:
     """Train (or continue with `resume`) into `out`; returns the final validation figures."""
     out.mkdir(parents=True, exist_ok=True)
@@ -327,7 +342,7 @@ def train(roots: list[Path], out: Path, config: TrainConfig, resume: bool = Fals
             log.append({"step": step, "loss": round(float(loss.detach()), 5),
                         **{k: round(float(v.detach()), 5) for k, v in terms.items()}})
             progress.update(1)
-            progress.set_postfix(loss=f"{float(loss):.3f}", images=len(source.records))
+            progress.set_postfix(loss=f"{log[-1]['loss']:.3f}", images=len(source.records))
             last = step == config.steps or progress_of(config, step, seconds()) >= 1.0
             if (step % config.validate_every == 0 or last) and split.val:
                 log.append({"step": step, **validate(net, split.val, config.val_images)})
@@ -349,6 +364,7 @@ def train(roots: list[Path], out: Path, config: TrainConfig, resume: bool = Fals
     info = {"command": " ".join(sys.argv), "commit": _git_commit(), "config": asdict(config),
             "datasets": [str(r) for r in roots], "train_images": len(source.records),
             "val_images_total": len(split.val), "steps": step, "seconds_this_run": round(time.time() - start_wall),
-            "cpu_seconds_this_run": round(time.process_time() - start_cpu), **final}
+            "cpu_seconds_this_run": round(time.process_time() - start_cpu), "seconds_total": round(seconds()),
+            **final}
     export_weights(net, out, info)
     return final
