@@ -79,7 +79,7 @@ PINNED_PICKLES = {CHECKPOINTS[name].sha256: CHECKPOINTS[name].filename for name 
 
 # Weights that ship inside the package (nothing to download): file name -> sha256, checked on every load.
 SHIPPED = {
-    "proposer_lite0.safetensors": "",  # cnos_runtime/proposals/weights/, how it was made beside it (.json)
+    "proposer_lite0.safetensors": "8d51f10e4c806d0a953ea9ea0587320028cc3573b66ca40158f44b85572182aa",  # cnos_runtime/proposals/weights/, how it was made beside it (.json)
 }
 
 
