@@ -78,8 +78,9 @@ PINNED_PICKLES = {CHECKPOINTS[name].sha256: CHECKPOINTS[name].filename for name 
 
 
 # Weights that ship inside the package (nothing to download): file name -> sha256, checked on every load.
+# cnos_runtime/proposals/weights/ holds them, with a JSON of how each was made beside it.
 SHIPPED = {
-    "proposer_lite0.safetensors": "8d51f10e4c806d0a953ea9ea0587320028cc3573b66ca40158f44b85572182aa",  # cnos_runtime/proposals/weights/, how it was made beside it (.json)
+    "proposer_lite0.safetensors": "8d51f10e4c806d0a953ea9ea0587320028cc3573b66ca40158f44b85572182aa",
 }
 
 
