@@ -2,7 +2,7 @@
 
 Scores, with the project's code (cnos_runtime.pose_eval, as `cnos eval-pose`):
 
-- the synthetic dataset of tests/runtime/pose_eval_dataset.py (depth, a symmetric cylinder and box, occlusion,
+- the synthetic dataset of tests/helpers/pose_eval_dataset.py (depth, a symmetric cylinder and box, occlusion,
   two instances of one object, dropped depth pixels) and its results CSV of perturbed estimates;
 - `lmo_dev`, if ../shared/data/real/lmo_dev is there (real LM-O, no depth): its ground-truth poses as
   estimates, and the same shifted by LMO_SHIFT_MM along the camera's x axis (MSSD and MSPD only);
@@ -35,11 +35,11 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "tests" / "runtime"))  # pose_eval_dataset.py: the test dataset
+sys.path.insert(0, str(REPO / "tests"))  # helpers/pose_eval_dataset.py: the test dataset
 
 import numpy as np  # noqa: E402
-import pose_eval_dataset  # noqa: E402
 from bop_toolkit_job import run_side  # noqa: E402
+from helpers import pose_eval_dataset  # noqa: E402
 
 from cnos_runtime import bop_io, pose_eval  # noqa: E402
 from cnos_runtime.pose_results import read_pose_results  # noqa: E402

@@ -41,9 +41,11 @@ def add_segmenter_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--descriptor-weights", help="descriptor checkpoint (default: the cache)")
     parser.add_argument("--scoring", choices=SCORINGS, default="cnos",
                         help="cnos: the semantic score (default); sam6d: SAM-6D's semantic, appearance and "
-                             "geometric scores")
+                             "geometric scores, as SAM-6D computes them; sam6d+: the same scores with the "
+                             "project's choices (patches valid from half covered, appearance and visible ratio "
+                             "over valid patches only, exclusive boxes, the model placed by its visible side)")
     parser.add_argument("--threshold", type=float,
-                        help=f"confidence threshold (default {defaults.threshold}; with sam6d the semantic "
+                        help=f"confidence threshold (default {defaults.threshold}; with sam6d(+) the semantic "
                              f"threshold, default {Sam6dConfig().semantic_threshold})")
     parser.add_argument("--max-dets", type=int, default=defaults.max_detections, help="detections kept per image")
     parser.add_argument("--aggregation", choices=AGGREGATIONS, default=defaults.aggregation)
@@ -51,9 +53,11 @@ def add_segmenter_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--half", action="store_true",
                         help="descriptors under fp16 (CUDA, channels-last) / bf16 (CPU) autocast; not the reference")
     parser.add_argument("--vis", type=Path, help="folder for one overlay PNG per image")
-    parser.add_argument("--vis-threshold", type=float, default=OverlayConfig().score_threshold,
-                        help="overlays draw detections scoring at least this (the results keep all)")
-    parser.add_argument("--vis-top", type=int, help="overlays draw the best N detections per object instead")
+    drawn = parser.add_mutually_exclusive_group()
+    drawn.add_argument("--vis-threshold", type=float,
+                       help="overlays draw detections scoring at least this (default: those in the upper half "
+                            "of the image's score range; the results keep all)")
+    drawn.add_argument("--vis-top", type=int, help="overlays draw the best N detections per object instead")
     parser.add_argument("--verbose", action="store_true", help="print per-image stage timings (and traces on errors)")
 
 
@@ -74,7 +78,8 @@ def segmenter_from_args(args: argparse.Namespace, bank: Bank, proposer_config=No
 
 
 def overlay_from_args(args: argparse.Namespace) -> OverlayConfig:
-    """What the overlays draw: --vis-top N per object, else scores >= --vis-threshold."""
+    """What the overlays draw: --vis-top N per object, scores >= --vis-threshold, or by default the upper half
+    of each image's score range."""
     return OverlayConfig(score_threshold=args.vis_threshold, top_per_object=args.vis_top)
 
 

@@ -8,11 +8,9 @@ import shutil
 
 import numpy as np
 import pytest
+from helpers.synthetic_bop import write_test_split, write_train_pbr
+from helpers.synthetic_scene import K, scene, scene_depth
 from PIL import Image
-from synthetic_bop import write_test_split, write_train_pbr
-from synthetic_pack import write_lite0_bank
-from test_segmenter import OBJ_IDS, scene
-from test_segmenter_sam6d import K, scene_depth
 
 from cnos_runtime.bank import Bank, build_bank, load_bank, save_bank
 from cnos_runtime.cli import main
@@ -24,11 +22,6 @@ from cnos_runtime.pbr_templates import PbrTemplateConfig, write_pbr_pack
 from cnos_runtime.scoring.scores import FORMULA_RGB, FORMULA_RGBD
 
 DEPTH_SCALE = 0.1  # raw PNG value x 0.1 = mm, as BOP's
-
-
-@pytest.fixture(scope="module")
-def bank_file(tmp_path_factory):
-    return write_lite0_bank(tmp_path_factory.mktemp("bank"), OBJ_IDS)
 
 
 @pytest.fixture
@@ -58,6 +51,18 @@ def test_segment_rgbd_with_sam6d(rgbd, bank_file):
     assert segment(rgbd, bank_file, "--depth", str(rgbd / "depth.png"), "--camera", str(rgbd / "entry.json")) == 0
     again = json.loads((rgbd / "out" / "results.json").read_text())
     assert [{**entry, "time": 0} for entry in again] == [{**entry, "time": 0} for entry in entries]
+
+
+def test_segment_rgbd_with_sam6d_plus(rgbd, bank_file):
+    """`--scoring sam6d+` runs the same scores with the project's choices: other numbers, same formula."""
+    depth = ("--depth", str(rgbd / "depth.png"), "--camera", str(rgbd / "camera.json"))
+    assert segment(rgbd, bank_file, *depth) == 0
+    exact = json.loads((rgbd / "out" / "results.json").read_text())
+    assert main(["segment", str(rgbd / "image.png"), "--bank", str(bank_file), "--proposals", "classical",
+                 "--scoring", "sam6d+", "--out", str(rgbd / "plus" / "results.json"), *depth]) == 0
+    plus = json.loads((rgbd / "plus" / "results.json").read_text())
+    assert plus and {entry["scoring"] for entry in plus} == {FORMULA_RGBD}
+    assert sorted(e["score"] for e in plus) != pytest.approx(sorted(e["score"] for e in exact), abs=1e-4)
 
 
 def write_bad(rgbd, case):
