@@ -16,6 +16,7 @@ COMMANDS = {
     "infer-bop": "infer_bop",
     "eval": "evaluate",
     "eval-pose": "eval_pose",
+    "train-proposer": "train_proposer",
 }
 
 
