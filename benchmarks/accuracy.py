@@ -44,7 +44,6 @@ from cnos_runtime.bank import build_bank  # noqa: E402
 from cnos_runtime.config import (  # noqa: E402
     AGGREGATIONS,
     SAM2_MODEL_TYPES,
-    SCORINGS,
     MatchingConfig,
     Sam2Config,
     SegmenterConfig,
@@ -54,12 +53,13 @@ from cnos_runtime.descriptors import RANDOM_WEIGHTS, build_descriptor  # noqa: E
 from cnos_runtime.evaluation import evaluate  # noqa: E402
 from cnos_runtime.images import load_rgb  # noqa: E402
 from cnos_runtime.infer_bop import target_images  # noqa: E402
-from cnos_runtime.matching import match  # noqa: E402
 from cnos_runtime.memory import fix_mmap_threshold  # noqa: E402
 from cnos_runtime.preprocess import geometry_boxes, proposal_image  # noqa: E402
 from cnos_runtime.proposals import build_proposer  # noqa: E402
 from cnos_runtime.proposals.filter import filter_proposals  # noqa: E402
 from cnos_runtime.results import detection_entries, write_results_atomic  # noqa: E402
+from cnos_runtime.scoring import SCORERS  # noqa: E402
+from cnos_runtime.scoring.matching import match  # noqa: E402
 from cnos_runtime.segmenter import Detections, Segmenter  # noqa: E402
 
 DESCRIPTORS = {"efficientnet_lite0": None, "dinov2_vits14 (random)": RANDOM_WEIGHTS}
@@ -210,7 +210,7 @@ def scoring_rows(work: Path, scene: str, bank, descriptor, args) -> list[tuple]:
             proposed[scene_id, im_id] = proposer(image, depth=depth, K=K, scene_id=scene_id, image_id=im_id)
             walls.append(time.perf_counter() - wall)
             cpus.append(time.process_time() - cpu)
-        for scoring in SCORINGS:
+        for scoring in SCORERS:
             segmenter = Segmenter(bank, Replay(proposed), descriptor, SegmenterConfig(scoring=scoring))
             entries, stages, stage_cpus = [], {"descriptors": [], "matching": []}, []
             for (scene_id, im_id), (image, depth, K) in frames.items():

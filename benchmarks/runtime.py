@@ -38,10 +38,10 @@ from cnos_runtime.bank import Bank  # noqa: E402
 from cnos_runtime.config import MatchingConfig, PreprocessConfig, Sam2Config, SamConfig  # noqa: E402
 from cnos_runtime.descriptors import RANDOM_WEIGHTS, build_descriptor  # noqa: E402
 from cnos_runtime.images import load_rgb  # noqa: E402
-from cnos_runtime.matching import match  # noqa: E402
 from cnos_runtime.memory import fix_mmap_threshold  # noqa: E402
 from cnos_runtime.preprocess import crop_proposals  # noqa: E402
 from cnos_runtime.proposals import Proposals, build_proposer  # noqa: E402
+from cnos_runtime.scoring.matching import match  # noqa: E402
 from cnos_runtime.segmenter import STAGES, Segmenter  # noqa: E402
 
 DEFAULT_IMAGE = REPO.parent / "shared" / "data" / "real" / "cnos_demo" / "bba_sauce_rgb.png"

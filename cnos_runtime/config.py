@@ -8,7 +8,7 @@ bop_toolkit's settings).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 from .errors import CnosError
 
@@ -87,10 +87,11 @@ class ProposalFilterConfig:
 
 
 @dataclass(frozen=True)
-class SamConfig:
-    """segment-anything's automatic mask generator with the CNOS settings, on the image resized to width 640."""
+class MaskGeneratorConfig:
+    """The settings that segment-anything's and sam2's automatic mask generators share, at the CNOS values:
+    a 32x32 point grid, batches of 64 points, the IoU and stability thresholds, box NMS, on the image resized
+    to width 640. Every field but `input_width` (and a subclass's `model_type`) goes to the generator."""
 
-    model_type: str = "vit_h"
     points_per_side: int = 32
     points_per_batch: int = 64
     pred_iou_thresh: float = 0.88
@@ -99,6 +100,18 @@ class SamConfig:
     min_mask_region_area: int = 0
     crop_n_layers: int = 0
     input_width: int = 640
+
+    def generator_options(self) -> dict:
+        """The generator's keyword arguments."""
+        return {item.name: getattr(self, item.name) for item in fields(self)
+                if item.name not in ("input_width", "model_type")}
+
+
+@dataclass(frozen=True)
+class SamConfig(MaskGeneratorConfig):
+    """segment-anything's automatic mask generator (ViT-H / L / B) with the CNOS settings."""
+
+    model_type: str = "vit_h"
 
     def __post_init__(self) -> None:
         if self.model_type not in SAM_MODEL_TYPES:
@@ -109,21 +122,12 @@ SAM2_MODEL_TYPES = ("hiera_t", "hiera_s", "hiera_b+", "hiera_l")
 
 
 @dataclass(frozen=True)
-class Sam2Config:
-    """sam2's automatic mask generator (SAM 2.1 hiera tiny / small / base+ / large) with the CNOS SAM settings
-    wherever the two generators share a parameter (grid, batch, thresholds, NMS, width 640). SAM 2 has no
-    CNOS setting of its own: `use_m2m` (mask-to-mask refinement) stays off and `multimask_output` on, the
-    sam2 defaults, and the model is built with sam2's own post-processing (`apply_postprocessing`)."""
+class Sam2Config(MaskGeneratorConfig):
+    """sam2's automatic mask generator (SAM 2.1 hiera tiny / small / base+ / large) with the CNOS SAM settings.
+    SAM 2 has no CNOS setting of its own: `use_m2m` (mask-to-mask refinement) stays off and `multimask_output`
+    on, the sam2 defaults, and the model is built with sam2's own post-processing (`apply_postprocessing`)."""
 
     model_type: str = "hiera_l"
-    points_per_side: int = 32
-    points_per_batch: int = 64
-    pred_iou_thresh: float = 0.88
-    stability_score_thresh: float = 0.97
-    box_nms_thresh: float = 0.7
-    min_mask_region_area: int = 0
-    crop_n_layers: int = 0
-    input_width: int = 640
     use_m2m: bool = False
 
     def __post_init__(self) -> None:
@@ -169,9 +173,6 @@ class ClassicalConfig:
     min_fill: float = 0.2
     max_proposals: int = 200
     dedupe_iou: float = 0.85
-
-
-SCORINGS = ("cnos", "sam6d")
 
 
 @dataclass(frozen=True)
@@ -261,8 +262,10 @@ class SegmenterConfig:
     sam6d: Sam6dConfig = Sam6dConfig()
 
     def __post_init__(self) -> None:
-        if self.scoring not in SCORINGS:
-            raise CnosError(f"SegmenterConfig.scoring must be one of {SCORINGS}, got {self.scoring!r}")
+        from .scoring import SCORERS
+
+        if self.scoring not in SCORERS:
+            raise CnosError(f"SegmenterConfig.scoring must be one of {tuple(SCORERS)}, got {self.scoring!r}")
 
 
 def segmenter_config(scoring: str = "cnos", threshold: float | None = None, aggregation: str = "mean_top_k",

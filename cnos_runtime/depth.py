@@ -9,12 +9,15 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from .bop_io import load_json, read_depth
 from .errors import CnosError
+
+if TYPE_CHECKING:
+    from .masks import MaskRegions
 
 
 class DepthError(CnosError):
@@ -63,13 +66,14 @@ def check_depth(image_shape: tuple[int, ...], depth, K) -> tuple[np.ndarray, np.
     return depth, check_K(K)
 
 
-def check_depth_in_masks(depth: np.ndarray, masks: torch.Tensor) -> None:
-    """Raise DepthError when the depth is zero inside every one of the (non-empty list of) masks."""
-    if len(masks) == 0:
+def check_depth_in_masks(depth: np.ndarray, regions: MaskRegions) -> None:
+    """Raise DepthError when the depth is zero inside every one of the (non-empty list of) masks, read
+    through their crops."""
+    if len(regions) == 0:
         return
-    valid = torch.from_numpy(depth > 0)
-    if not any(bool((chunk & valid).any()) for chunk in masks.split(16)):
-        raise DepthError(f"depth is all zero inside every one of the {len(masks)} proposals "
+    inside = (regions.window(index, depth)[crop.numpy()] for index, crop in enumerate(regions.crops))
+    if not any(bool((values > 0).any()) for values in inside):
+        raise DepthError(f"depth is all zero inside every one of the {len(regions)} proposals "
                          "(missing depth, or a depth map that does not belong to this image?)")
 
 

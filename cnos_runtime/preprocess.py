@@ -233,10 +233,17 @@ def crop_regions(image: np.ndarray, crops, boxes, config: PreprocessConfig = Pre
     """crop_proposals for masks kept cropped to their tight boxes (bool [y1 - y0, x1 - x0] each, boxes int
     x0, y0, x1, y1): the image pixels are one gather (`crop_layout` of the geometry's boxes), each mask crop
     is read at (row - y0, col - x0), so a huge image costs no full-size mask or float copy."""
+    return crop_regions_and_masks(image, crops, boxes, config)[0]
+
+
+def crop_regions_and_masks(image: np.ndarray, crops, boxes,
+                           config: PreprocessConfig = PreprocessConfig()) -> tuple[torch.Tensor, torch.Tensor]:
+    """`crop_regions` and the masks cut the same way, float [N, size, size] (as `crop_masks` of the full-size
+    masks with proposals=True: patch coverage lines up with the patches)."""
     image = np.asarray(image)
     _check_image(image)
     if len(crops) == 0:
-        return torch.zeros((0, 3, config.size, config.size))
+        return torch.zeros((0, 3, config.size, config.size)), torch.zeros((0, config.size, config.size))
     boxes = torch.as_tensor(np.asarray(boxes, dtype=np.int64)).reshape(-1, 4)
     crops = [torch.as_tensor(np.asarray(crop, dtype=bool)) for crop in crops]
     if not all(bool(crop.any()) for crop in crops):
@@ -250,10 +257,11 @@ def crop_regions(image: np.ndarray, crops, boxes, config: PreprocessConfig = Pre
         crop[(row - y0).clamp(0, crop.shape[0] - 1)[:, None], (col - x0).clamp(0, crop.shape[1] - 1)[None, :]]
         for crop, row, col, (x0, y0, _, _) in zip(crops, rows, cols, boxes.tolist(), strict=True)
     ]) & valid
+    masks = inside.float()
     pixels, inside = pixels.permute(0, 3, 1, 2).float().div_(255), inside[:, None]
     if config.query_background == "black":
-        return normalise(pixels * inside)
-    return normalise(pixels) * inside  # "mask_after_norm": the reference CNOS query crops
+        return normalise(pixels * inside), masks
+    return normalise(pixels) * inside, masks  # "mask_after_norm": the reference CNOS query crops
 
 
 def _check_image(image: np.ndarray) -> None:

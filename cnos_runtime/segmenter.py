@@ -1,13 +1,13 @@
-"""The CNOS pipeline on one image: proposals -> filter -> crops -> descriptors -> matching -> Detections.
+"""The CNOS pipeline on one image: proposals -> filter -> scoring (crops, descriptors, matching) -> Detections.
 
-With `SegmenterConfig(scoring="sam6d")` the matching stage scores as SAM-6D (`scoring.sam6d`); depth and K,
-when given, go to the proposer (context keys `depth`, `K`) and to SAM-6D's geometric score.
+The scorer is the `SegmenterConfig.scoring` one (`cnos_runtime.scoring`: `cnos`, or `sam6d`, SAM-6D's scores);
+depth and K, when given, go to the proposer (context keys `depth`, `K`) and to the scorer.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -16,46 +16,30 @@ import torch
 from .config import SegmenterConfig
 from .depth import DepthError, check_depth, check_depth_in_masks
 from .descriptors import build_descriptor
-from .descriptors.base import synchronize
-from .matching import match
-from .preprocess import crop_regions, geometry_boxes, proposal_image
-from .proposals import DEFAULT_PROPOSER, Proposals, build_proposer, check_image
-from .proposals.base import MaskRegions
+from .masks import MaskRegions
+from .preprocess import proposal_image
+from .proposals import DEFAULT_PROPOSER, PROPOSERS, Proposer, build_proposer, check_image
 from .proposals.filter import filter_proposals
-from .scoring.sam6d import Sam6dScorer
+from .scoring import SCORERS, build_scorer
+from .stages import describe_config
 
 STAGES = ("proposals", "descriptors", "matching")
 
 
+@dataclass
 class Detections:
-    """Detected objects, best first, at the image's resolution; timings in seconds per stage.
+    """Detected objects, best first, at the image's resolution, their masks kept cropped to their boxes
+    (`regions`); timings in seconds per stage; with sam6d scoring, each detection's final-score formula."""
 
-    The masks are kept cropped to their boxes (`regions`, as Proposals keep them); `masks` expands them to
-    bool [D, H, W] (D x H x W bytes, the expensive path kept for old callers). `Detections(masks, ...)` takes
-    full-size masks, `from_regions` cropped ones.
-    """
-
-    def __init__(self, masks: torch.Tensor, boxes: torch.Tensor, obj_ids: torch.Tensor, scores: torch.Tensor,
-                 timings: dict[str, float] | None = None, formulas: list[str] | None = None):
-        self.regions = MaskRegions.from_masks(masks)
-        self.boxes, self.obj_ids, self.scores, self.timings = boxes, obj_ids, scores, dict(timings or {})
-        self.formulas = formulas  # sam6d scoring: each detection's final-score formula
-
-    @classmethod
-    def from_regions(cls, regions: MaskRegions, boxes: torch.Tensor, obj_ids: torch.Tensor, scores: torch.Tensor,
-                     timings: dict[str, float] | None = None, formulas: list[str] | None = None) -> Detections:
-        detections = cls.__new__(cls)
-        detections.regions, detections.boxes, detections.obj_ids = regions, boxes, obj_ids
-        detections.scores, detections.timings, detections.formulas = scores, dict(timings or {}), formulas
-        return detections
+    regions: MaskRegions
+    boxes: torch.Tensor
+    obj_ids: torch.Tensor
+    scores: torch.Tensor
+    timings: dict[str, float] = field(default_factory=dict)
+    formulas: list[str] | None = None
 
     def __len__(self) -> int:
         return len(self.regions)
-
-    @property
-    def masks(self) -> torch.Tensor:
-        """Full-size bool masks [D, H, W] (expensive); results and overlays expand one mask at a time."""
-        return self.regions.all_full()
 
     @property
     def seconds(self) -> float:
@@ -66,42 +50,27 @@ class Detections:
 class Segmenter:
     """Segments the bank's objects in RGB(-D) images: `segment(image, depth=None, K=None, **context)`.
 
-    Proposers are called `proposer(image, **context)`; with depth the context has `depth` and `K` (a
-    proposer that does not use them ignores them; one whose class sets `needs_depth = True` gets an error
-    when they are missing). `gt` needs `scene_id` and `image_id` in the context.
+    Proposers are called `proposer(image, **context)`; with depth the context has `depth` and `K`. A proposer
+    that cannot work without them (`needs_depth`, as its spec says) gets an error when they are missing.
+    `gt` needs `scene_id` and `image_id` in the context.
     """
 
-    def __init__(self, bank, proposer: Callable[..., Proposals], descriptor,
-                 config: SegmenterConfig = SegmenterConfig()):
+    def __init__(self, bank, proposer: Proposer, descriptor, config: SegmenterConfig = SegmenterConfig(),
+                 needs_depth: bool = False):
         bank.check_descriptor(descriptor)
         self.bank, self.proposer, self.descriptor, self.config = bank, proposer, descriptor, config
+        self.needs_depth = needs_depth
         self.obj_ids = torch.as_tensor(bank.obj_ids, dtype=torch.int64)
         self.preprocess = bank.preprocess_config
-        self.templates = bank.descriptors.to(descriptor.device)  # matched where the descriptors are computed
-        self.sam6d = Sam6dScorer(bank, descriptor, config) if config.scoring == "sam6d" else None
-
-    @property
-    def needs_depth(self) -> bool:
-        """Whether the proposer cannot work without depth and K."""
-        return bool(getattr(self.proposer, "needs_depth", False))
+        self.scorer = build_scorer(config.scoring, bank, descriptor, config)
 
     @property
     def uses_depth(self) -> bool:
-        """Whether depth changes the result: a depth proposer, or sam6d's geometric score."""
-        return self.needs_depth or self.sam6d is not None
-
-    def describe(self, image: np.ndarray, regions: MaskRegions) -> torch.Tensor:
-        """Descriptors [N, C] of the proposals' crops, computed `proposal_chunk` masks at a time."""
-        step = self.config.proposal_chunk
-        chunks = [
-            self.descriptor(crop_regions(image, regions.crops[start:start + step],
-                                         regions.offsets[start:start + step].numpy(), self.preprocess))
-            for start in range(0, len(regions), step)
-        ]
-        return torch.cat(chunks) if chunks else torch.zeros((0, self.descriptor.dim))
+        """Whether depth changes the result: a depth proposer, or a scorer that reads it (sam6d)."""
+        return self.needs_depth or SCORERS[self.config.scoring].uses_depth
 
     def segment(self, image: np.ndarray, depth: np.ndarray | None = None, K: np.ndarray | None = None,
-                **context) -> Detections:
+                **context: Any) -> Detections:
         """Detections of the bank's objects in an RGB uint8 HxWx3 image (empty when nothing is proposed).
 
         depth: float32 HxW in mm (0 = missing) aligned with the image; K: its 3x3 intrinsics. Bad depth or K
@@ -118,47 +87,55 @@ class Segmenter:
         image = proposal_image(image, geometry)
         proposals = filter_proposals(self.proposer(image, **context), self.config.proposal_filter, geometry)
         if depth is not None:
-            check_depth_in_masks(depth, proposals.masks)
+            check_depth_in_masks(depth, proposals.regions)
         proposed = time.perf_counter()
-        if self.sam6d is not None:
-            return self._sam6d_detections(image, proposals, depth, K, proposed - start)
-        query = self.describe(image, proposals.regions)
-        synchronize(query.device)
-        described = time.perf_counter()
-        nms_boxes = geometry_boxes(proposals.boxes, geometry).to(query.device)
-        result = match(query, self.templates, nms_boxes, self.config.matching)
-        kept = result.proposal_index.cpu()
-        matched = time.perf_counter()
-        return Detections.from_regions(
-            proposals.regions.select(kept),
-            boxes=proposals.boxes[kept],
-            obj_ids=self.obj_ids[result.obj_index.cpu()],
-            scores=result.score.cpu().float(),
-            timings={"proposals": proposed - start, "descriptors": described - proposed,
-                     "matching": matched - described},
+        scored = self.scorer(image, proposals, depth, K)
+        return Detections(
+            proposals.regions.select(scored.proposal_index),
+            boxes=proposals.boxes[scored.proposal_index],
+            obj_ids=self.obj_ids[scored.obj_index],
+            scores=scored.score,
+            timings={"proposals": proposed - start, "descriptors": scored.descriptor_seconds,
+                     "matching": scored.matching_seconds},
+            formulas=scored.formulas,
         )
 
-    def _sam6d_detections(self, image, proposals: Proposals, depth, K, proposal_seconds: float) -> Detections:
-        result = self.sam6d(image, proposals, depth, K)
-        return Detections.from_regions(
-            proposals.regions.select(result.proposal_index),
-            boxes=proposals.boxes[result.proposal_index],
-            obj_ids=self.obj_ids[result.obj_index],
-            scores=result.score,
-            timings={"proposals": proposal_seconds, "descriptors": result.descriptor_seconds,
-                     "matching": result.matching_seconds},
-            formulas=result.formulas,
-        )
+
+@dataclass(frozen=True)
+class SegmenterRecipe:
+    """What `build` makes a Segmenter of, for a bank: the named proposer with its weights and config (None:
+    its spec's defaults, filled in here), the SegmenterConfig, the bank's own descriptor
+    (`Bank.descriptor_name`) with `descriptor_weights`, `half` (the descriptor under fp16 on CUDA / bf16 on
+    CPU autocast), all on `device`. `settings()` are the JSON values of everything but the device: what a
+    run's results depend on besides the bank and the images."""
+
+    proposer: str = DEFAULT_PROPOSER
+    proposer_config: Any = None
+    config: SegmenterConfig = SegmenterConfig()
+    proposer_weights: Any = None
+    descriptor_weights: Any = None
+    half: bool = False
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        spec = PROPOSERS.get(self.proposer)
+        if spec is not None and self.proposer_config is None and spec.config is not None:
+            object.__setattr__(self, "proposer_config", spec.config())
+
+    def settings(self) -> dict:
+        return {item.name: describe_config(getattr(self, item.name)) for item in fields(self) if item.name != "device"}
+
+    def build(self, bank) -> Segmenter:
+        descriptor = build_descriptor(bank.descriptor_name, weights=self.descriptor_weights, device=self.device)
+        descriptor.half = self.half
+        proposer = build_proposer(self.proposer, weights=self.proposer_weights, device=self.device,
+                                  config=self.proposer_config)
+        return Segmenter(bank, proposer, descriptor, self.config, needs_depth=PROPOSERS[self.proposer].needs_depth)
 
 
 def build_segmenter(bank, proposer: str = DEFAULT_PROPOSER, proposer_config: Any = None, device: str = "cpu",
                     proposer_weights: Any = None, descriptor_weights: Any = None,
                     config: SegmenterConfig = SegmenterConfig(), half: bool = False) -> Segmenter:
-    """A Segmenter for `bank`: the bank's own descriptor (`Bank.descriptor_name`) with `descriptor_weights`, and
-    the named proposer with its weights and config (None = defaults), both on `device`; `half` runs the
-    descriptor under fp16 (CUDA) / bf16 (CPU) autocast."""
-    descriptor = build_descriptor(bank.descriptor_name, weights=descriptor_weights, device=device)
-    descriptor.half = half
-    proposer_fn = build_proposer(proposer, weights=proposer_weights, device=device, config=proposer_config)
-    return Segmenter(bank, proposer=proposer_fn, descriptor=descriptor, config=config)
-
+    """`SegmenterRecipe(...).build(bank)`: a Segmenter for `bank` with the named proposer (see SegmenterRecipe)."""
+    return SegmenterRecipe(proposer, proposer_config, config, proposer_weights, descriptor_weights, half,
+                           device).build(bank)

@@ -13,68 +13,29 @@ import hashlib
 import os
 import urllib.error
 import urllib.request
-from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import torch
 from tqdm import tqdm
 
 from .atomic import atomic_path
+from .descriptors import DESCRIPTORS
 from .errors import CnosError
+from .proposals import PROPOSERS
+from .stages import Checkpoint
 
-_DINOV2 = "https://dl.fbaipublicfiles.com/dinov2"
-_SAM = "https://dl.fbaipublicfiles.com/segment_anything"
-_SAM2 = "https://dl.fbaipublicfiles.com/segment_anything_2/092824"
-_ULTRALYTICS = "https://github.com/ultralytics/assets/releases/download/v8.2.0"
+if TYPE_CHECKING:
+    import torch
 
-
-@dataclass(frozen=True)
-class Checkpoint:
-    """A downloadable checkpoint and the sha256 of the published file."""
-
-    filename: str
-    url: str
-    sha256: str
-
-
-def _dinov2(variant: str, sha256: str) -> Checkpoint:
-    filename = f"dinov2_{variant}_pretrain.pth"
-    return Checkpoint(filename, f"{_DINOV2}/dinov2_{variant}/{filename}", sha256)
-
-
-# Meta and Ultralytics publish no checksums; these digests of the official files agree across many
-# independent projects that pin them (e.g. refiners' DINOv2 conversion scripts, micro-sam's SAM registry).
-CHECKPOINTS = {
-    "dinov2_vits14": _dinov2("vits14", "b938bf1bc15cd2ec0feacfe3a1bb553fe8ea9ca46a7e1d8d00217f29aef60cd9"),
-    "dinov2_vitb14": _dinov2("vitb14", "0b8b82f85de91b424aded121c7e1dcc2b7bc6d0adeea651bf73a13307fad8c73"),
-    "dinov2_vitl14": _dinov2("vitl14", "d5383ea8f4877b2472eb973e0fd72d557c7da5d3611bd527ceeb1d7162cbf428"),
-    "dinov2_vitg14": _dinov2("vitg14", "baf8467e50af277596bbbafa06887c177ee899ab46033649c383577d7e9309d3"),
-    "sam_vit_h": Checkpoint("sam_vit_h_4b8939.pth", f"{_SAM}/sam_vit_h_4b8939.pth",
-                            "a7bf3b02f3ebf1267aba913ff637d9a2d5c33d3173bb679e46d9f338c26f262e"),
-    "sam_vit_l": Checkpoint("sam_vit_l_0b3195.pth", f"{_SAM}/sam_vit_l_0b3195.pth",
-                            "3adcc4315b642a4d2101128f611684e8734c41232a17c648ed1693702a49a622"),
-    "sam_vit_b": Checkpoint("sam_vit_b_01ec64.pth", f"{_SAM}/sam_vit_b_01ec64.pth",
-                            "ec2df62732614e57411cdcf32a23ffdf28910380d03139ee0f4fcbe91eb8c912"),
-    # SAM 2.1 (facebookresearch/sam2 checkpoints/download_ckpts.sh); digests = Hugging Face's LFS sha256 of
-    # facebook/sam2.1-hiera-* (the same files), as pinned by independent projects.
-    "sam2_hiera_t": Checkpoint("sam2.1_hiera_tiny.pt", f"{_SAM2}/sam2.1_hiera_tiny.pt",
-                               "7402e0d864fa82708a20fbd15bc84245c2f26dff0eb43a4b5b93452deb34be69"),
-    "sam2_hiera_s": Checkpoint("sam2.1_hiera_small.pt", f"{_SAM2}/sam2.1_hiera_small.pt",
-                               "6d1aa6f30de5c92224f8172114de081d104bbd23dd9dc5c58996f0cad5dc4d38"),
-    "sam2_hiera_b+": Checkpoint("sam2.1_hiera_base_plus.pt", f"{_SAM2}/sam2.1_hiera_base_plus.pt",
-                                "a2345aede8715ab1d5d31b4a509fb160c5a4af1970f199d9054ccfb746c004c5"),
-    "sam2_hiera_l": Checkpoint("sam2.1_hiera_large.pt", f"{_SAM2}/sam2.1_hiera_large.pt",
-                               "2647878d5dfa5098f2f8649825738a9345572bae2d4350a2468587ece47dd318"),
-    "fastsam_x": Checkpoint("FastSAM-x.pt", f"{_ULTRALYTICS}/FastSAM-x.pt",
-                            "752cadc2828edb1cd4bc4f9eb587100631af06ea2108f4c9ed56df4755701e76"),
-    "fastsam_s": Checkpoint("FastSAM-s.pt", f"{_ULTRALYTICS}/FastSAM-s.pt",
-                            "c9f78716a81c7aff0d608ccc73e1b82ab3aaad86005049f6a92106a0be6d0844"),
+# name -> Checkpoint: the checkpoints every proposer and descriptor declares in its spec (`cnos_runtime.stages`).
+CHECKPOINTS: dict[str, Checkpoint] = {
+    name: checkpoint for registry in (PROPOSERS, DESCRIPTORS) for spec in registry.values()
+    for name, checkpoint in spec.checkpoints.items()
 }
 
 # The checkpoints that are pickles with code (ultralytics unpickles them): loaded only when their sha256 is one
-# of these official releases. The FastSAM digests are GitHub's own `digest` of the ultralytics/assets release
-# files (v8.2.0 and v8.4.0 hold the same bytes: 144,972,346 and 23,851,578).
-PINNED_PICKLES = {CHECKPOINTS[name].sha256: CHECKPOINTS[name].filename for name in ("fastsam_x", "fastsam_s")}
+# of these official releases.
+PINNED_PICKLES = {checkpoint.sha256: checkpoint.filename for checkpoint in CHECKPOINTS.values() if checkpoint.pickled}
 
 
 def cache_dir() -> Path:
@@ -154,6 +115,8 @@ def check_pinned_pickle(path: str | Path, trust: bool = False) -> Path:
 
 def load_state_dict_safely(path: str | Path) -> dict[str, torch.Tensor]:
     """Tensors from a .safetensors file or a plain torch checkpoint, never running pickled code."""
+    import torch
+
     path = Path(path)
     try:
         if path.suffix == ".safetensors":

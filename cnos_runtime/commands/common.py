@@ -7,39 +7,28 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from ..atomic import check_writable
-from ..config import (
-    AGGREGATIONS,
-    SAM2_MODEL_TYPES,
-    SAM_MODEL_TYPES,
-    SCORINGS,
-    FastSamConfig,
-    MatchingConfig,
-    OverlayConfig,
-    Sam2Config,
-    Sam6dConfig,
-    SamConfig,
-    segmenter_config,
-)
+from ..config import AGGREGATIONS, MatchingConfig, OverlayConfig, Sam6dConfig, segmenter_config
 from ..descriptors import DESCRIPTORS
+from ..proposals import PROPOSERS
+from ..scoring import SCORERS
+from ..stages import add_options
 
 if TYPE_CHECKING:
     from ..bank import Bank
-    from ..segmenter import Segmenter
+    from ..segmenter import Segmenter, SegmenterRecipe
 
 
 def add_segmenter_arguments(parser: argparse.ArgumentParser) -> None:
-    """--bank, the proposer's and descriptor's weights, matching, scoring, --device, --vis and --verbose."""
+    """--bank, the proposers' options (from their specs) and weights, the descriptor's weights, matching,
+    scoring, --device, --vis and --verbose."""
     defaults = MatchingConfig()
     parser.add_argument("--bank", type=Path, required=True, help="bank file written by `cnos bank`")
-    parser.add_argument("--sam-model", choices=SAM_MODEL_TYPES, default=SamConfig().model_type)
-    parser.add_argument("--sam2-model", choices=SAM2_MODEL_TYPES, default=Sam2Config().model_type)
-    parser.add_argument("--proposer-weights", help="SAM / FastSAM checkpoint (default: the cache)")
-    parser.add_argument("--trust-checkpoint", action="store_true",
-                        help="load a FastSAM .pt that is not an official release (it is unpickled: it can run code)")
+    add_options(parser, PROPOSERS.values())
+    parser.add_argument("--proposer-weights", help="the proposer's checkpoint (default: the cache)")
     parser.add_argument("--descriptor", choices=sorted(DESCRIPTORS),
                         help="refuse the bank unless it was built with this descriptor (default: the bank's)")
     parser.add_argument("--descriptor-weights", help="descriptor checkpoint (default: the cache)")
-    parser.add_argument("--scoring", choices=SCORINGS, default="cnos",
+    parser.add_argument("--scoring", choices=list(SCORERS), default="cnos",
                         help="cnos: the semantic score (default); sam6d: SAM-6D's semantic, appearance and "
                              "geometric scores")
     parser.add_argument("--threshold", type=float,
@@ -57,20 +46,21 @@ def add_segmenter_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--verbose", action="store_true", help="print per-image stage timings (and traces on errors)")
 
 
+def segmenter_recipe(args: argparse.Namespace, proposer_config=None) -> SegmenterRecipe:
+    """What the options describe: the proposer's config from its spec's options (or `proposer_config`, for
+    the `gt` dataset), the SegmenterConfig, weights, --half and --device."""
+    from ..segmenter import SegmenterRecipe
+
+    if proposer_config is None:
+        proposer_config = PROPOSERS[args.proposals].config_from(args)
+    return SegmenterRecipe(args.proposals, proposer_config,
+                           segmenter_config(args.scoring, args.threshold, args.aggregation, args.max_dets),
+                           args.proposer_weights, args.descriptor_weights, args.half, args.device)
+
+
 def segmenter_from_args(args: argparse.Namespace, bank: Bank, proposer_config=None) -> Segmenter:
     """The Segmenter the options describe; `proposer_config` overrides the one they give (the `gt` dataset)."""
-    from ..segmenter import build_segmenter
-
-    if proposer_config is None and args.proposals == "sam":
-        proposer_config = SamConfig(model_type=args.sam_model)
-    if proposer_config is None and args.proposals == "sam2":
-        proposer_config = Sam2Config(model_type=args.sam2_model)
-    if proposer_config is None and args.proposals == "fastsam":
-        proposer_config = FastSamConfig(trust_checkpoint=args.trust_checkpoint)
-    config = segmenter_config(args.scoring, args.threshold, args.aggregation, args.max_dets)
-    return build_segmenter(bank, args.proposals, proposer_config=proposer_config, device=args.device,
-                           proposer_weights=args.proposer_weights, descriptor_weights=args.descriptor_weights,
-                           config=config, half=args.half)
+    return segmenter_recipe(args, proposer_config).build(bank)
 
 
 def overlay_from_args(args: argparse.Namespace) -> OverlayConfig:

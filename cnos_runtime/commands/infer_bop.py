@@ -19,7 +19,7 @@ from pathlib import Path
 from ..bop_io import TARGETS_FILE
 from ..errors import CnosError
 from ..proposals import PROPOSERS
-from .common import add_segmenter_arguments, check_outputs, overlay_from_args, segmenter_from_args
+from .common import add_segmenter_arguments, check_outputs, overlay_from_args, segmenter_recipe
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -45,7 +45,12 @@ def dataset_segmenter(args: argparse.Namespace, layout):
     from ..bank import load_bank
 
     bank = load_bank(args.bank, expected_descriptor=args.descriptor)
-    return segmenter_from_args(args, bank, proposer_config=layout if args.proposals == "gt" else None)
+    return dataset_recipe(args, layout).build(bank)
+
+
+def dataset_recipe(args: argparse.Namespace, layout):
+    """The SegmenterRecipe of the options (the `gt` proposer's config is the dataset)."""
+    return segmenter_recipe(args, proposer_config=layout if args.proposals == "gt" else None)
 
 
 def segmenter_jobs(segmenter, layout, images: list[tuple[int, int]]) -> list:
@@ -56,18 +61,22 @@ def segmenter_jobs(segmenter, layout, images: list[tuple[int, int]]) -> list:
 
 
 def checkpoint_settings(args: argparse.Namespace) -> dict:
-    """What the results depend on: --resume refuses checkpoints made with other values."""
+    """What the results depend on: --resume refuses checkpoints made with other values. Besides the dataset,
+    targets and bank, the configs the Segmenter is built from (`SegmenterRecipe.settings`), as JSON values."""
+    import json
+
+    from ..bop_io import DatasetLayout
+
+    layout = DatasetLayout(args.dataset, args.split, args.sensor)
     bank = Path(args.bank).resolve()
     if not bank.is_file():
         raise CnosError(f"{args.bank}: bank file not found")
     stat = bank.stat()
-    return {"dataset": str(Path(args.dataset).resolve()), "split": args.split, "targets": args.targets,
-            "bank": str(bank), "bank_size": stat.st_size, "bank_mtime_ns": stat.st_mtime_ns,
-            "proposals": args.proposals, "sam_model": args.sam_model, "proposer_weights": args.proposer_weights,
-            "descriptor": args.descriptor, "descriptor_weights": args.descriptor_weights,
-            "threshold": args.threshold, "max_dets": args.max_dets, "aggregation": args.aggregation,
-            "scoring": args.scoring, "sensor": args.sensor,
-            "overlays": None if args.vis is None else dataclasses.asdict(overlay_from_args(args))}
+    settings = {"dataset": str(Path(args.dataset).resolve()), "split": args.split, "targets": args.targets,
+                "bank": str(bank), "bank_size": stat.st_size, "bank_mtime_ns": stat.st_mtime_ns,
+                "descriptor": args.descriptor, "sensor": args.sensor, **dataset_recipe(args, layout).settings(),
+                "overlays": None if args.vis is None else dataclasses.asdict(overlay_from_args(args))}
+    return json.loads(json.dumps(settings))  # as read back from settings.json (tuples are lists there)
 
 
 def check_ray_arguments(args: argparse.Namespace) -> None:

@@ -56,7 +56,7 @@ def image_jobs(paths: list[Path], depths: list[Path] | None = None, camera: Path
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("images", nargs="+", type=Path, help="RGB images (PNG/JPEG; RGBA, 16-bit, grey accepted)")
-    parser.add_argument("--proposals", choices=[name for name in PROPOSERS if name != "gt"],
+    parser.add_argument("--proposals", choices=[name for name, spec in PROPOSERS.items() if spec.cli],
                         default=DEFAULT_PROPOSER, help="proposer (default: sam, as CNOS)")
     parser.add_argument("--out", type=Path, required=True, help="results JSON (BOP name: METHOD_DATASET-SPLIT.json)")
     parser.add_argument("--depth", nargs="+", type=Path, help="16-bit depth PNGs, one per image, in that order")

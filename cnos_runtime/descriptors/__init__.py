@@ -1,7 +1,9 @@
 """Descriptor registry: `build_descriptor(name, weights=None, device="cpu", **options)` by name, segment-anything
-style. A descriptor maps preprocessed crops [B, 3, S, S] to one vector each.
+style. A descriptor (`base.Descriptor`) maps preprocessed crops [B, 3, S, S] to one vector each.
 
-The builders' modules (torch, timm) load on the first build, so listing the names stays cheap.
+As the proposers (see `cnos_runtime.proposals`), each descriptor module defines its `SPEC` (or `SPECS`, one per
+model size), a `cnos_runtime.stages.StageSpec`: `DESCRIPTORS` (name -> StageSpec) is found from this
+package's modules, which import torch and timm only inside their functions, so listing the names stays cheap.
 """
 
 from __future__ import annotations
@@ -10,21 +12,15 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from ..errors import CnosError
-from ..lazy import lazy_builder, lazy_exports
+from ..lazy import lazy_exports
+from ..stages import discover
 
 if TYPE_CHECKING:
     from .base import Descriptor
 
 DEFAULT_DESCRIPTOR = "dinov2_vitl14"
 
-# name -> builder(weights=None, device="cpu", chunk_size=...) returning a descriptor.
-DESCRIPTORS = {
-    "dinov2_vits14": lazy_builder(f"{__name__}.dinov2", "build_dinov2", "dinov2_vits14"),
-    "dinov2_vitb14": lazy_builder(f"{__name__}.dinov2", "build_dinov2", "dinov2_vitb14"),
-    "dinov2_vitl14": lazy_builder(f"{__name__}.dinov2", "build_dinov2", "dinov2_vitl14"),
-    "dinov2_vitg14": lazy_builder(f"{__name__}.dinov2", "build_dinov2", "dinov2_vitg14"),
-    "efficientnet_lite0": lazy_builder(f"{__name__}.efficientnet", "build_efficientnet_lite0"),
-}
+DESCRIPTORS = discover(__name__, __path__)
 
 
 def build_descriptor(name: str = DEFAULT_DESCRIPTOR, weights: str | Path | None = None, device: str = "cpu",
@@ -33,7 +29,7 @@ def build_descriptor(name: str = DEFAULT_DESCRIPTOR, weights: str | Path | None 
     `options` go to its builder (`chunk_size`, or timm overrides such as `depth` for DINOv2)."""
     if name not in DESCRIPTORS:
         raise CnosError(f"unknown descriptor {name!r}; choose one of {', '.join(DESCRIPTORS)}")
-    return DESCRIPTORS[name](weights=weights, device=device, **options)
+    return DESCRIPTORS[name].build(weights=weights, device=device, **options)
 
 
 __getattr__ = lazy_exports(__name__, {"RANDOM_WEIGHTS": "base", "Descriptor": "base"})

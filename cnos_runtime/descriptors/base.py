@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from contextlib import contextmanager, nullcontext
-
-import torch
-import torch.nn.functional as F
+from typing import TYPE_CHECKING
 
 from ..errors import CnosError
+
+if TYPE_CHECKING:
+    import torch
 
 RANDOM_WEIGHTS = "random"  # pass as `weights` for a seeded random initialisation (tests, timing)
 RANDOM_SEED = 0
@@ -16,12 +17,16 @@ RANDOM_SEED = 0
 def synchronize(device: torch.device) -> None:
     """Wait for queued GPU work so that stage timings are honest."""
     if device.type == "cuda":
+        import torch
+
         torch.cuda.synchronize(device)
 
 
 @contextmanager
 def seeded(seed: int = RANDOM_SEED):
     """Deterministic random initialisation without touching the caller's global RNG state."""
+    import torch
+
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         yield
@@ -44,6 +49,8 @@ class Descriptor:
     def __init__(self, name: str, model: torch.nn.Module, dim: int, weights_sha256: str,
                  device: str | torch.device = "cpu", chunk_size: int = 16, input_size: int = 224,
                  patch_size: int = 14, patch_dim: int | None = None):
+        import torch
+
         self.name = name
         self.dim = dim
         self.patch_size = patch_size
@@ -70,11 +77,15 @@ class Descriptor:
         return self.input_size // self.patch_size
 
     def _autocast(self):
+        import torch
+
         if not self.half:
             return nullcontext()
         return torch.autocast(self.device.type, dtype=torch.float16 if self.device.type == "cuda" else torch.bfloat16)
 
     def _chunks(self, batch: torch.Tensor):
+        import torch
+
         expected = (3, self.input_size, self.input_size)
         if batch.ndim != 4 or tuple(batch.shape[1:]) != expected:
             shape = ", ".join(map(str, expected))
@@ -86,6 +97,9 @@ class Descriptor:
             yield chunk
 
     def __call__(self, batch: torch.Tensor) -> torch.Tensor:
+        import torch
+        import torch.nn.functional as F
+
         outputs = []
         with torch.inference_mode(), self._autocast():
             for chunk in self._chunks(batch):
@@ -95,6 +109,9 @@ class Descriptor:
     def with_patches(self, batch: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """L2-normalised descriptors [N, C] and L2-normalised patch descriptors [N, grid * grid, patch_dim]
         (row-major over the grid), float32 on `device`, from one forward pass per chunk."""
+        import torch
+        import torch.nn.functional as F
+
         descriptors, patches = [], []
         with torch.inference_mode(), self._autocast():
             for chunk in self._chunks(batch):

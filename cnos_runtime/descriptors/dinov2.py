@@ -10,17 +10,17 @@ factor (16 + 0.1) / 37), so the features equal those of the reference torch.hub 
 
 from __future__ import annotations
 
+import functools
 import math
 from pathlib import Path
-
-import timm
-import torch
-import torch.nn.functional as F
-from timm.models.vision_transformer import checkpoint_filter_fn
+from typing import TYPE_CHECKING
 
 from ..errors import CnosError
-from ..weights import load_state_dict_safely, resolve_checkpoint, sha256_file
+from ..stages import Checkpoint, StageSpec
 from .base import RANDOM_SEED, RANDOM_WEIGHTS, Descriptor, seeded
+
+if TYPE_CHECKING:
+    import torch
 
 TIMM_MODELS = {
     "dinov2_vits14": "vit_small_patch14_dinov2",
@@ -48,6 +48,9 @@ def _listing(keys: list[str], limit: int = 8) -> str:
 
 def resample_pos_embed_as_dinov2(pos_embed: torch.Tensor, grid: int) -> torch.Tensor:
     """[1, 1 + M*M, C] -> [1, 1 + grid*grid, C] with the formula of DINOv2's `interpolate_pos_encoding`."""
+    import torch
+    import torch.nn.functional as F
+
     old = math.isqrt(pos_embed.shape[1] - 1)
     if old == grid:
         return pos_embed
@@ -60,6 +63,10 @@ def resample_pos_embed_as_dinov2(pos_embed: torch.Tensor, grid: int) -> torch.Te
 
 def load_dinov2_weights(model: torch.nn.Module, path: Path, name: str) -> None:
     """Load a Meta or timm DINOv2 checkpoint into `model`; any key or shape mismatch raises CnosError."""
+    from timm.models.vision_transformer import checkpoint_filter_fn
+
+    from ..weights import load_state_dict_safely
+
     state = dict(load_state_dict_safely(path))
     try:
         if "pos_embed" in state:
@@ -81,6 +88,10 @@ def build_dinov2(name: str, weights: str | Path | None = None, device: str = "cp
 
     `model_overrides` go to `timm.create_model` (e.g. `depth=2` for a small model of the same class).
     """
+    import timm
+
+    from ..weights import resolve_checkpoint, sha256_file
+
     if name not in TIMM_MODELS:
         raise CnosError(f"unknown DINOv2 variant {name!r}; known: {', '.join(TIMM_MODELS)}")
     with seeded():
@@ -96,3 +107,23 @@ def build_dinov2(name: str, weights: str | Path | None = None, device: str = "cp
         weights_sha256 = sha256_file(path)
     return DinoV2Descriptor(name, model, model.num_features, weights_sha256, device, chunk_size, INPUT_SIZE,
                             patch_size=model.patch_embed.patch_size[0])
+
+
+_DINOV2 = "https://dl.fbaipublicfiles.com/dinov2"
+# Meta publishes no checksums; these digests of the official files agree across many independent projects
+# that pin them (e.g. refiners' DINOv2 conversion scripts).
+_DIGESTS = {
+    "vits14": "b938bf1bc15cd2ec0feacfe3a1bb553fe8ea9ca46a7e1d8d00217f29aef60cd9",
+    "vitb14": "0b8b82f85de91b424aded121c7e1dcc2b7bc6d0adeea651bf73a13307fad8c73",
+    "vitl14": "d5383ea8f4877b2472eb973e0fd72d557c7da5d3611bd527ceeb1d7162cbf428",
+    "vitg14": "baf8467e50af277596bbbafa06887c177ee899ab46033649c383577d7e9309d3",
+}
+
+
+def _spec(variant: str) -> StageSpec:
+    name, filename = f"dinov2_{variant}", f"dinov2_{variant}_pretrain.pth"
+    checkpoint = Checkpoint(filename, f"{_DINOV2}/{name}/{filename}", _DIGESTS[variant])
+    return StageSpec(name=name, build=functools.partial(build_dinov2, name), checkpoints={name: checkpoint})
+
+
+SPECS = tuple(_spec(variant) for variant in _DIGESTS)

@@ -15,12 +15,16 @@ checkpoint is available, not to measure accuracy.
 from __future__ import annotations
 
 import heapq
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
 from ..config import ClassicalConfig
-from .base import Proposals, check_image, resize_to_width
+from ..stages import StageSpec
+from .base import check_image, resize_to_width
+
+if TYPE_CHECKING:
+    from ..masks import Proposals
 
 HISTOGRAM_BINS = 25
 DEDUPE_GRID_STEP = 4  # mask IoU for de-duplication is computed on every 4th pixel
@@ -125,6 +129,8 @@ def _sorted_by_label(values: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray
 
 def deduplicate(masks: np.ndarray, scores: np.ndarray, iou: float, limit: int) -> np.ndarray:
     """Indices of masks [N, h, w] kept greedily by score, dropping any whose IoU with a kept one reaches `iou`."""
+    import torch
+
     grid = torch.from_numpy(masks.reshape(len(masks), -1)).float()
     intersections = grid @ grid.T
     areas = intersections.diagonal()
@@ -147,8 +153,11 @@ class ClassicalProposer:
     def __init__(self, config: ClassicalConfig = ClassicalConfig()):
         self.config = config
 
-    def __call__(self, image: np.ndarray, **context) -> Proposals:
+    def __call__(self, image: np.ndarray, **context: Any) -> Proposals:
+        import torch
         from skimage.segmentation import felzenszwalb
+
+        from ..masks import Proposals
 
         check_image(image)
         config = self.config
@@ -185,3 +194,6 @@ def build_classical_proposer(weights=None, device: str = "cpu", config: Classica
 
         raise CnosError(f"the classical proposer uses no weights, but got {weights}")
     return ClassicalProposer(config or ClassicalConfig())
+
+
+SPEC = StageSpec(name="classical", build=build_classical_proposer, config=ClassicalConfig)

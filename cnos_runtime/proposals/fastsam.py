@@ -8,11 +8,17 @@ unpickle code.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 import numpy as np
 
 from ..config import FastSamConfig
 from ..errors import CnosError
-from .base import Proposals, check_image
+from ..stages import Checkpoint, Option, StageSpec
+from .base import check_image
+
+if TYPE_CHECKING:
+    from ..masks import Proposals
 
 INSTALL_HINT = "the fastsam proposer needs ultralytics: pip install 'opencnos[fastsam]'"
 
@@ -32,7 +38,9 @@ class FastSamProposer:
     def __init__(self, model, device: str = "cpu", config: FastSamConfig = FastSamConfig()):
         self.model, self.device, self.config = model, device, config
 
-    def __call__(self, image: np.ndarray, **context) -> Proposals:
+    def __call__(self, image: np.ndarray, **context: Any) -> Proposals:
+        from ..masks import Proposals
+
         check_image(image)
         config = self.config
         result = self.model(
@@ -60,3 +68,19 @@ def build_fastsam_proposer(weights=None, device: str = "cpu", config: FastSamCon
     FastSAM = import_fastsam()
     checkpoint = check_pinned_pickle(resolve_checkpoint("fastsam_x", weights), trust=config.trust_checkpoint)
     return FastSamProposer(FastSAM(str(checkpoint)), device, config)
+
+
+# Ultralytics' `.pt` releases are pickles with code: `pickled` pins their digests, GitHub's own `digest` of the
+# ultralytics/assets release files (v8.2.0 and v8.4.0 hold the same bytes: 144,972,346 and 23,851,578).
+_ULTRALYTICS = "https://github.com/ultralytics/assets/releases/download/v8.2.0"
+SPEC = StageSpec(
+    name="fastsam", build=build_fastsam_proposer, config=FastSamConfig,
+    checkpoints={
+        "fastsam_x": Checkpoint("FastSAM-x.pt", f"{_ULTRALYTICS}/FastSAM-x.pt",
+                                "752cadc2828edb1cd4bc4f9eb587100631af06ea2108f4c9ed56df4755701e76", pickled=True),
+        "fastsam_s": Checkpoint("FastSAM-s.pt", f"{_ULTRALYTICS}/FastSAM-s.pt",
+                                "c9f78716a81c7aff0d608ccc73e1b82ab3aaad86005049f6a92106a0be6d0844", pickled=True),
+    },
+    options=(Option("--trust-checkpoint", "trust_checkpoint",
+                    "load a FastSAM .pt that is not an official release (it is unpickled: it can run code)"),),
+)

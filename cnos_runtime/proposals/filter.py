@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from ..config import ProposalFilterConfig
-from ..preprocess import geometry_boxes
-from .base import Proposals
+
+if TYPE_CHECKING:
+    from ..masks import Proposals
 
 
 def filter_proposals(proposals: Proposals, config: ProposalFilterConfig = ProposalFilterConfig(),
@@ -13,6 +16,8 @@ def filter_proposals(proposals: Proposals, config: ProposalFilterConfig = Propos
 
     The box is the geometry's (see `geometry_boxes`): under "cnos" the reference's, one pixel narrower and
     shorter, with the reference's float32 arithmetic."""
+    from ..preprocess import geometry_boxes
+
     if len(proposals) == 0:
         return proposals
     image_area = proposals.size[0] * proposals.size[1]

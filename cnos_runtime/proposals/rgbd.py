@@ -21,14 +21,19 @@ planar face instead.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 import numpy as np
-import torch
 
 from ..config import RgbdConfig
 from ..depth import check_depth
 from ..errors import CnosError
-from .base import Proposals, check_image, masks_to_size, resize_to_width
+from ..stages import StageSpec
+from .base import check_image, resize_to_width
 from .classical import DEDUPE_GRID_STEP, deduplicate
+
+if TYPE_CHECKING:
+    from ..masks import Proposals
 
 PLANE_FIT_POINTS = 20_000  # the plane is fitted to every k-th point, at most about this many
 LIGHTNESS_WEIGHT = 0.5  # colour splits count CIELAB lightness at half weight: shading rarely cuts an object
@@ -98,12 +103,15 @@ def colour_parts(lab: np.ndarray, superpixels: np.ndarray, mask: np.ndarray,
 class RgbdProposer:
     """Support plane (RANSAC) + 3D clusters (DBSCAN) + colour cuts, on the image resized to `input_width`."""
 
-    needs_depth = True
-
     def __init__(self, config: RgbdConfig | None = None):
         self.config = config or RgbdConfig()
 
-    def __call__(self, image: np.ndarray, *, depth=None, K=None, **context) -> Proposals:
+    def __call__(self, image: np.ndarray, *, depth: np.ndarray | None = None, K: np.ndarray | None = None,
+                 **context: Any) -> Proposals:
+        import torch
+
+        from ..masks import Proposals
+
         check_image(image)
         if depth is None or K is None:
             raise CnosError("the rgbd proposer needs depth and camera intrinsics: call it with depth= (float32 "
@@ -126,8 +134,8 @@ class RgbdProposer:
         masks, scores = np.stack(masks), np.asarray(scores, dtype=np.float32)
         kept = deduplicate(masks[:, ::DEDUPE_GRID_STEP, ::DEDUPE_GRID_STEP], scores, config.dedupe_iou,
                            config.max_proposals)
-        full = masks_to_size(torch.from_numpy(masks[kept]), image.shape[:2])
-        return Proposals.from_masks(full, torch.from_numpy(scores[kept]))
+        return Proposals.from_small_masks(torch.from_numpy(masks[kept]), torch.from_numpy(scores[kept]),
+                                          image.shape[:2])
 
     def propose(self, image: np.ndarray, depth: np.ndarray, K: np.ndarray) -> tuple[list[np.ndarray], list[float]]:
         """Masks (at the resized resolution) and scores of the clusters and their colour parts."""
@@ -193,3 +201,6 @@ def build_rgbd_proposer(weights=None, device: str = "cpu", config: RgbdConfig | 
     if weights is not None:
         raise CnosError(f"the rgbd proposer uses no weights, but got {weights}")
     return RgbdProposer(config or RgbdConfig())
+
+
+SPEC = StageSpec(name="rgbd", build=build_rgbd_proposer, config=RgbdConfig, needs_depth=True)

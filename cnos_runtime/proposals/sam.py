@@ -2,45 +2,27 @@
 
 from __future__ import annotations
 
-import numpy as np
-import torch
+from typing import TYPE_CHECKING
 
-from ..config import SamConfig
+from ..config import SAM_MODEL_TYPES, SamConfig
 from ..errors import CnosError
-from .base import Proposals, check_image, resize_to_width
+from ..stages import Checkpoint, Option, StageSpec
+from .generator import GeneratorProposer
+
+if TYPE_CHECKING:
+    import torch
+
+_SAM = "https://dl.fbaipublicfiles.com/segment_anything"
 
 
-class SamProposer:
-    """Runs SamAutomaticMaskGenerator on the image resized to `config.input_width`; masks come back full size.
-
-    The proposer score is SAM's predicted IoU.
-    """
+class SamProposer(GeneratorProposer):
+    """SamAutomaticMaskGenerator of the model `sam` with the settings of `config`."""
 
     def __init__(self, sam: torch.nn.Module, config: SamConfig = SamConfig()):
         from segment_anything import SamAutomaticMaskGenerator
 
-        self.config = config
-        self.generator = SamAutomaticMaskGenerator(
-            sam,
-            points_per_side=config.points_per_side,
-            points_per_batch=config.points_per_batch,
-            pred_iou_thresh=config.pred_iou_thresh,
-            stability_score_thresh=config.stability_score_thresh,
-            box_nms_thresh=config.box_nms_thresh,
-            crop_n_layers=config.crop_n_layers,
-            min_mask_region_area=config.min_mask_region_area,
-            output_mode="binary_mask",
-        )
-
-    def __call__(self, image: np.ndarray, **context) -> Proposals:
-        check_image(image)
-        small = resize_to_width(image, self.config.input_width)
-        records = self.generator.generate(small)
-        if not records:
-            return Proposals.empty(image.shape[:2])
-        masks = torch.from_numpy(np.stack([record["segmentation"] for record in records]))
-        scores = torch.tensor([record["predicted_iou"] for record in records], dtype=torch.float32)
-        return Proposals.from_small_masks(masks, scores, image.shape[:2])
+        super().__init__(SamAutomaticMaskGenerator(sam, output_mode="binary_mask", **config.generator_options()),
+                         config)
 
 
 def load_sam(model_type: str, checkpoint, device: str = "cpu") -> torch.nn.Module:
@@ -59,10 +41,24 @@ def load_sam(model_type: str, checkpoint, device: str = "cpu") -> torch.nn.Modul
     return sam.to(device).eval()
 
 
-def build_sam_proposer(weights=None, device: str = "cpu", config: SamConfig | None = None) -> SamProposer:
+def build_sam_proposer(weights=None, device: str = "cpu", config: SamConfig | None = None) -> GeneratorProposer:
     """SAM (ViT-H unless `config.model_type` says vit_l / vit_b); weights from a path or the cache."""
     from ..weights import resolve_checkpoint
 
     config = config or SamConfig()
     checkpoint = resolve_checkpoint(f"sam_{config.model_type}", weights)
     return SamProposer(load_sam(config.model_type, checkpoint, device), config)
+
+
+SPEC = StageSpec(
+    name="sam", build=build_sam_proposer, config=SamConfig,
+    checkpoints={
+        "sam_vit_h": Checkpoint("sam_vit_h_4b8939.pth", f"{_SAM}/sam_vit_h_4b8939.pth",
+                                "a7bf3b02f3ebf1267aba913ff637d9a2d5c33d3173bb679e46d9f338c26f262e"),
+        "sam_vit_l": Checkpoint("sam_vit_l_0b3195.pth", f"{_SAM}/sam_vit_l_0b3195.pth",
+                                "3adcc4315b642a4d2101128f611684e8734c41232a17c648ed1693702a49a622"),
+        "sam_vit_b": Checkpoint("sam_vit_b_01ec64.pth", f"{_SAM}/sam_vit_b_01ec64.pth",
+                                "ec2df62732614e57411cdcf32a23ffdf28910380d03139ee0f4fcbe91eb8c912"),
+    },
+    options=(Option("--sam-model", "model_type", "SAM model of --proposals sam", SAM_MODEL_TYPES),),
+)

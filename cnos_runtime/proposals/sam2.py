@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
-import numpy as np
-import torch
+from typing import TYPE_CHECKING
 
-from ..config import Sam2Config
+from ..config import SAM2_MODEL_TYPES, Sam2Config
 from ..errors import CnosError
-from .base import Proposals, check_image, resize_to_width
+from ..stages import Checkpoint, Option, StageSpec
+from .generator import GeneratorProposer
+
+if TYPE_CHECKING:
+    import torch
 
 # model type -> the sam2 package's Hydra config
 SAM2_CONFIGS = {
@@ -16,44 +19,19 @@ SAM2_CONFIGS = {
     "hiera_b+": "configs/sam2.1/sam2.1_hiera_b+.yaml",
     "hiera_l": "configs/sam2.1/sam2.1_hiera_l.yaml",
 }
+_SAM2 = "https://dl.fbaipublicfiles.com/segment_anything_2/092824"
 
 
-class Sam2Proposer:
-    """Runs SAM2AutomaticMaskGenerator on the image resized to `config.input_width`; masks come back full size.
-
-    The proposer score is SAM 2's predicted IoU.
-    """
+class Sam2Proposer(GeneratorProposer):
+    """SAM2AutomaticMaskGenerator of `model` with the settings of `config`."""
 
     def __init__(self, model: torch.nn.Module, config: Sam2Config = Sam2Config()):
         from sam2.automatic_mask_generator import SAM2AutomaticMaskGenerator
 
-        self.config = config
-        self.generator = SAM2AutomaticMaskGenerator(
-            model,
-            points_per_side=config.points_per_side,
-            points_per_batch=config.points_per_batch,
-            pred_iou_thresh=config.pred_iou_thresh,
-            stability_score_thresh=config.stability_score_thresh,
-            box_nms_thresh=config.box_nms_thresh,
-            crop_n_layers=config.crop_n_layers,
-            min_mask_region_area=config.min_mask_region_area,
-            use_m2m=config.use_m2m,
-            output_mode="binary_mask",
-        )
+        generator = SAM2AutomaticMaskGenerator(model, output_mode="binary_mask", **config.generator_options())
         side = model.image_size  # the predictor assumes 1024 px; its feature sizes follow the model's input
-        self.generator.predictor._bb_feat_sizes = [(side // 4, side // 4), (side // 8, side // 8),
-                                                   (side // 16, side // 16)]
-
-    def __call__(self, image: np.ndarray) -> Proposals:
-        check_image(image)
-        small = resize_to_width(image, self.config.input_width)
-        with torch.inference_mode():
-            records = self.generator.generate(small)
-        if not records:
-            return Proposals.empty(image.shape[:2])
-        masks = torch.from_numpy(np.stack([record["segmentation"] for record in records]))
-        scores = torch.tensor([record["predicted_iou"] for record in records], dtype=torch.float32)
-        return Proposals.from_small_masks(masks, scores, image.shape[:2])
+        generator.predictor._bb_feat_sizes = [(side // 4, side // 4), (side // 8, side // 8), (side // 16, side // 16)]
+        super().__init__(generator, config)
 
 
 def _listing(keys: list[str], limit: int = 4) -> str:
@@ -90,7 +68,7 @@ def load_sam2(model_type: str, checkpoint, device: str = "cpu", image_size: int 
     return model.to(device).eval()
 
 
-def build_sam2_proposer(weights=None, device: str = "cpu", config: Sam2Config | None = None) -> Sam2Proposer:
+def build_sam2_proposer(weights=None, device: str = "cpu", config: Sam2Config | None = None) -> GeneratorProposer:
     """SAM 2.1 (hiera large unless `config.model_type` says hiera_t / hiera_s / hiera_b+); weights from a
     path or the cache."""
     from ..weights import resolve_checkpoint
@@ -98,3 +76,21 @@ def build_sam2_proposer(weights=None, device: str = "cpu", config: Sam2Config | 
     config = config or Sam2Config()
     checkpoint = resolve_checkpoint(f"sam2_{config.model_type}", weights)
     return Sam2Proposer(load_sam2(config.model_type, checkpoint, device), config)
+
+
+# SAM 2.1 (facebookresearch/sam2 checkpoints/download_ckpts.sh); digests = Hugging Face's LFS sha256 of
+# facebook/sam2.1-hiera-* (the same files), as pinned by independent projects.
+SPEC = StageSpec(
+    name="sam2", build=build_sam2_proposer, config=Sam2Config,
+    checkpoints={
+        "sam2_hiera_t": Checkpoint("sam2.1_hiera_tiny.pt", f"{_SAM2}/sam2.1_hiera_tiny.pt",
+                                   "7402e0d864fa82708a20fbd15bc84245c2f26dff0eb43a4b5b93452deb34be69"),
+        "sam2_hiera_s": Checkpoint("sam2.1_hiera_small.pt", f"{_SAM2}/sam2.1_hiera_small.pt",
+                                   "6d1aa6f30de5c92224f8172114de081d104bbd23dd9dc5c58996f0cad5dc4d38"),
+        "sam2_hiera_b+": Checkpoint("sam2.1_hiera_base_plus.pt", f"{_SAM2}/sam2.1_hiera_base_plus.pt",
+                                    "a2345aede8715ab1d5d31b4a509fb160c5a4af1970f199d9054ccfb746c004c5"),
+        "sam2_hiera_l": Checkpoint("sam2.1_hiera_large.pt", f"{_SAM2}/sam2.1_hiera_large.pt",
+                                   "2647878d5dfa5098f2f8649825738a9345572bae2d4350a2468587ece47dd318"),
+    },
+    options=(Option("--sam2-model", "model_type", "SAM 2.1 model of --proposals sam2", SAM2_MODEL_TYPES),),
+)

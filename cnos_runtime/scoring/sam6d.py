@@ -12,57 +12,56 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
-import torch.nn.functional as F
 
-from ..descriptors.base import synchronize
-from ..matching import best_per_object, object_scores
-from ..preprocess import crop_masks, crop_proposals
-from ..proposals import Proposals
-from .scores import (
-    FORMULA_RGB,
-    FORMULA_RGBD,
-    appearance_scores,
-    final_scores,
-    geometric_scores,
-    patch_coverage,
-    visible_ratios,
-)
+from ..config import Sam6dConfig, SegmenterConfig
+from ..stages import StageSpec
+from .base import Scored
+
+if TYPE_CHECKING:
+    import torch
+
+    from ..masks import MaskRegions, Proposals
 
 
 @dataclass
-class Sam6dResult:
-    """Kept proposals, best first, with every score; `formulas[i]` is the final-score formula of detection i."""
+class Sam6dResult(Scored):
+    """Kept proposals, best first, with every score (`score` is the final one); `formulas[i]` is the
+    final-score formula of detection i."""
 
-    proposal_index: torch.Tensor  # int64 [D]
-    obj_index: torch.Tensor  # int64 [D]
-    score: torch.Tensor  # float32 [D], final
     semantic: torch.Tensor
     appearance: torch.Tensor
     visible: torch.Tensor
     geometric: torch.Tensor  # 0 where there was no depth
     view_index: torch.Tensor  # int64 [D], the best template
-    formulas: list[str]
-    descriptor_seconds: float
-    matching_seconds: float
 
 
 class Sam6dScorer:
     """Scores proposals against a version 2 bank (patch descriptors, rotations, model points)."""
 
-    def __init__(self, bank, descriptor, config):
+    def __init__(self, bank, descriptor, config: SegmenterConfig):
+        import torch.nn.functional as F
+
         bank.check_sam6d(str(bank.path) if bank.path is not None else "the bank")
         self.bank, self.descriptor, self.config = bank, descriptor, config
         self.templates = F.normalize(bank.descriptors.float(), dim=-1).to(descriptor.device)
         self.template_valid = bank.patch_coverage.float() >= config.sam6d.patch_coverage  # [O, V, P]
 
-    def _chunk(self, image: np.ndarray, masks: torch.Tensor, preprocess):
+    def _chunk(self, image: np.ndarray, regions: MaskRegions, preprocess):
         """One chunk's selected proposals (local index), objects, best views, semantic, appearance, visible."""
+        import torch
+
+        from ..descriptors.base import synchronize
+        from ..preprocess import crop_regions_and_masks
+        from .matching import object_scores
+        from .scores import appearance_scores, patch_coverage, visible_ratios
+
         config, device = self.config, self.descriptor.device
         start = time.perf_counter()
-        descriptors, patches = self.descriptor.with_patches(crop_proposals(image, masks.numpy(), preprocess))
+        crops, crop_masks = crop_regions_and_masks(image, regions.crops, regions.offsets.numpy(), preprocess)
+        descriptors, patches = self.descriptor.with_patches(crops)
         synchronize(device)
         described = time.perf_counter()
         semantic, obj_index = object_scores(descriptors, self.templates, config.matching.aggregation,
@@ -71,7 +70,7 @@ class Sam6dScorer:
         obj_index = obj_index[selected]
         per_view = torch.einsum("nc,nvc->nv", descriptors[selected], self.templates[obj_index])
         view_index = per_view.argmax(dim=1)
-        query_masks = crop_masks(masks[selected.cpu()].numpy(), preprocess.size, preprocess.geometry, proposals=True)
+        query_masks = crop_masks[selected.cpu()]
         query_valid = patch_coverage(query_masks, self.descriptor.patch_size).to(device) >= config.sam6d.patch_coverage
         template = self.bank.read_patches(obj_index, view_index).to(device)
         template_valid = self.template_valid[obj_index.cpu(), view_index.cpu()].to(device)
@@ -84,13 +83,19 @@ class Sam6dScorer:
 
     def __call__(self, image: np.ndarray, proposals: Proposals, depth: np.ndarray | None = None,
                  K: np.ndarray | None = None) -> Sam6dResult:
-        preprocess = self.bank.preprocess_config
-        columns, describing, matching, offset = [[] for _ in range(6)], 0.0, 0.0, 0
+        import torch
+
+        from .matching import best_per_object
+        from .scores import FORMULA_RGB, FORMULA_RGBD, final_scores, geometric_scores
+
+        preprocess, step = self.bank.preprocess_config, self.config.proposal_chunk
+        columns: list[list[torch.Tensor]] = [[] for _ in range(6)]
+        describing, matching = 0.0, 0.0
         with torch.inference_mode():
-            for masks in proposals.masks.split(self.config.proposal_chunk):
-                values, described, matched = self._chunk(image, masks, preprocess)
+            for offset in range(0, len(proposals), step):
+                chunk = proposals.regions.select(torch.arange(offset, min(offset + step, len(proposals))))
+                values, described, matched = self._chunk(image, chunk, preprocess)
                 values[0] = values[0] + offset
-                offset += len(masks)
                 for column, value in zip(columns, values, strict=True):
                     column.append(value)
                 describing, matching = describing + described, matching + matched
@@ -103,7 +108,7 @@ class Sam6dScorer:
             if depth is not None and len(selected):
                 geometric, has_depth = geometric_scores(
                     self.bank.model_points[obj_index], self.bank.rotations[obj_index, view_index],
-                    proposals.masks[selected], proposals.boxes[selected], torch.from_numpy(depth),
+                    proposals.regions.select(selected), proposals.boxes[selected], torch.from_numpy(depth),
                     torch.from_numpy(np.asarray(K, dtype=np.float64)))
             score = torch.where(has_depth, final_scores(semantic, appearance, geometric, visible),
                                 final_scores(semantic, appearance))
@@ -112,7 +117,10 @@ class Sam6dScorer:
             matching += time.perf_counter() - start
         return Sam6dResult(
             proposal_index=selected[kept], obj_index=obj_index[kept], score=score[kept].float(),
-            semantic=semantic[kept], appearance=appearance[kept], visible=visible[kept],
-            geometric=geometric[kept], view_index=view_index[kept],
             formulas=[FORMULA_RGBD if flag else FORMULA_RGB for flag in has_depth[kept].tolist()],
-            descriptor_seconds=describing, matching_seconds=matching)
+            descriptor_seconds=describing, matching_seconds=matching,
+            semantic=semantic[kept], appearance=appearance[kept], visible=visible[kept],
+            geometric=geometric[kept], view_index=view_index[kept])
+
+
+SPEC = StageSpec(name="sam6d", build=Sam6dScorer, config=Sam6dConfig, uses_depth=True)

@@ -10,8 +10,13 @@ patch vectors and counts non-zeros), and the box IoU is computed per pair.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 import torch.nn.functional as F
+
+if TYPE_CHECKING:
+    from ..masks import MaskRegions
 
 FORMULA_RGBD = "(semantic + appearance + geometric * visible) / (2 + visible)"
 FORMULA_RGB = "(semantic + appearance) / 2"
@@ -51,18 +56,19 @@ def visible_ratios(query: torch.Tensor, query_valid: torch.Tensor, template: tor
     return matched.sum(dim=1) / template_valid.sum(dim=1).clamp(min=1)
 
 
-def depth_translations(masks: torch.Tensor, depth: torch.Tensor, K: torch.Tensor,
-                       chunk: int = 16) -> tuple[torch.Tensor, torch.Tensor]:
+def depth_translations(regions: MaskRegions, depth: torch.Tensor,
+                       K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The mean [N, 3] (mm, camera frame) of each mask's back-projected pixels with depth, and whether it
-    has any (bool [N]). Pixel (u, v) is column u, row v; depth [H, W] in mm, 0 = missing; K 3x3."""
-    height, width = depth.shape
-    v, u = torch.meshgrid(torch.arange(height, dtype=torch.float64), torch.arange(width, dtype=torch.float64),
-                          indexing="ij")
-    z = depth.double()
-    # Sums over a mask of z, u*z, v*z and of the valid-pixel count, all at once: [H*W, 4].
-    terms = torch.stack([z, u * z, v * z, (z > 0).double()], dim=-1).reshape(-1, 4)
-    sums = torch.cat([part.reshape(len(part), -1).double() @ terms for part in masks.split(chunk)]) \
-        if len(masks) else torch.zeros((0, 4), dtype=torch.float64)
+    has any (bool [N]). Pixel (u, v) is column u, row v; depth [H, W] in mm, 0 = missing; K 3x3. Each mask
+    is read through its crop, in float64, so memory follows the masks, not the image."""
+    depth = torch.as_tensor(depth)
+    sums = torch.zeros((len(regions), 4), dtype=torch.float64)
+    for index, crop in enumerate(regions.crops):
+        x1, y1, _, _ = regions.offsets[index].tolist()
+        rows, cols = torch.nonzero(crop, as_tuple=True)
+        z = regions.window(index, depth)[rows, cols].double()
+        u, v = (cols + x1).double(), (rows + y1).double()
+        sums[index] = torch.stack([z.sum(), (u * z).sum(), (v * z).sum(), (z > 0).sum().double()])
     count = sums[:, 3]
     has_depth = count > 0
     mean_z, mean_uz, mean_vz = (sums[:, :3] / count.clamp(min=1)[:, None]).unbind(dim=1)
@@ -120,7 +126,7 @@ def visible_side_centres(points: torch.Tensor, K: torch.Tensor, grid: int = 32,
     return (points * visible[..., None]).sum(dim=1) / visible.sum(dim=1, keepdim=True)
 
 
-def geometric_scores(points: torch.Tensor, rotations: torch.Tensor, masks: torch.Tensor, boxes: torch.Tensor,
+def geometric_scores(points: torch.Tensor, rotations: torch.Tensor, regions: MaskRegions, boxes: torch.Tensor,
                      depth: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """SAM-6D's geometric score [N]: the IoU of each proposal's box with the box of its object's points
     [N, M, 3] rotated by its best template's rotation [N, 3, 3], moved to the mean of the proposal's
@@ -133,14 +139,14 @@ def geometric_scores(points: torch.Tensor, rotations: torch.Tensor, masks: torch
     nor grows because the visible surface is nearer than the object's middle. A flat, centred object facing
     the camera is placed the same way by both.
     """
-    translations, has_depth = depth_translations(masks, depth, K)
+    translations, has_depth = depth_translations(regions, depth, K)
     translations, K = translations.to(points.device)[:, None, :], K.to(points.device)
     rotated = points.float() @ rotations.float().transpose(1, 2)
     placed = rotated - rotated.mean(dim=1, keepdim=True) + translations
     placed = placed - visible_side_centres(placed, K)[:, None, :] + translations
     identity = torch.zeros_like(translations[:, 0])
     projected = projected_boxes(placed, torch.eye(3, device=points.device).expand(len(points), 3, 3), identity, K,
-                                tuple(depth.shape))
+                                regions.size)
     scores = paired_box_iou(projected, boxes.to(projected.device).float())
     return torch.where(has_depth.to(scores.device), scores, torch.zeros_like(scores)), has_depth
 

@@ -16,6 +16,7 @@ torch = pytest.importorskip("torch")
 from blender_addon.scenes.render import render_scene  # noqa: E402
 from blender_addon.scenes.spec import load_scene_spec  # noqa: E402
 from cnos_runtime import bop_io  # noqa: E402
+from cnos_runtime.masks import MaskRegions  # noqa: E402
 from cnos_runtime.proposals import boxes_from_masks  # noqa: E402
 from cnos_runtime.scoring.scores import geometric_scores  # noqa: E402
 from cnos_runtime.scoring.templates import sample_model_points  # noqa: E402
@@ -45,7 +46,8 @@ def test_ground_truth_masks_score_at_least_0_9(tmp_path):
             mask = torch.from_numpy(bop_io.read_mask(layout.mask_visib_path(scene_id, im_id, gt_id)))[None]
             points = torch.from_numpy(sample_model_points(layout.model_path(instance["obj_id"])))[None]
             rotation = torch.from_numpy(instance["cam_R_m2c"]).float()[None]
-            score, has_depth = geometric_scores(points, rotation, mask, boxes_from_masks(mask), depth, K)
+            regions = MaskRegions.from_masks(mask)
+            score, has_depth = geometric_scores(points, rotation, regions, boxes_from_masks(mask), depth, K)
             assert bool(has_depth)
             scores[im_id, gt_id, instance["obj_id"]] = float(score)
     assert len(scores) >= 8, scores

@@ -42,7 +42,7 @@ def best_ious(layout: bop_io.DatasetLayout, proposer) -> list[float]:
         camera = cameras[im_id]
         depth = bop_io.read_depth(layout.depth_path(1, im_id), camera["depth_scale"])
         proposals = proposer(load_rgb(layout.image_path(1, im_id)), depth=depth, K=camera["cam_K"])
-        masks = proposals.masks.numpy()
+        masks = np.stack([proposals.regions.full(index).numpy() for index in range(len(proposals))])
         info = bop_io.load_scene_gt_info(layout.scene_gt_info_path(1))[im_id]
         for gt_id, instance in enumerate(instances):
             if (im_id, instance["obj_id"]) not in targets or info[gt_id]["visib_fract"] < 0.1:

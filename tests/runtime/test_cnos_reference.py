@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 from cnos_reference_inputs import OBJ_IDS, PooledProjection, scene, templates
+from full_masks import full_masks
 
 from cnos_runtime.bank import Bank
 from cnos_runtime.config import PreprocessConfig, ProposalFilterConfig
@@ -42,7 +43,8 @@ def segment(geometry: str):
     image, proposal_masks = scene()
     proposals = Proposals.from_masks(torch.from_numpy(proposal_masks), torch.ones(len(proposal_masks)))
     detections = Segmenter(bank, lambda _: proposals, descriptor).segment(image)
-    index = [int(np.flatnonzero((proposal_masks == mask.numpy()).all(axis=(1, 2)))[0]) for mask in detections.masks]
+    index = [int(np.flatnonzero((proposal_masks == mask.numpy()).all(axis=(1, 2)))[0])
+             for mask in full_masks(detections.regions)]
     return detections, index
 
 

@@ -3,12 +3,13 @@
 import numpy as np
 import pytest
 import torch
+from full_masks import full_masks
 from PIL import Image
 
 from cnos_runtime.batch import ImageJob, segment_images
 from cnos_runtime.errors import CnosError
-from cnos_runtime.proposals import Proposals, masks_to_size
-from cnos_runtime.proposals.base import MaskRegions
+from cnos_runtime.masks import MaskRegions
+from cnos_runtime.proposals import Proposals, boxes_from_masks, masks_to_size
 from cnos_runtime.proposals.filter import filter_proposals
 
 
@@ -40,7 +41,8 @@ def test_a_thin_mask_that_downsampling_skips_is_dropped_as_masks_to_size_drops_i
     small[1, 100:300, 100:300] = True
     expected = Proposals.from_masks(masks_to_size(small, (72, 96)), torch.ones(2))
     proposals = Proposals.from_small_masks(small, torch.ones(2), (72, 96))
-    assert len(expected) == 1 and len(proposals) == 1 and torch.equal(proposals.masks, expected.masks)
+    assert len(expected) == 1 and len(proposals) == 1
+    assert torch.equal(full_masks(proposals.regions), full_masks(expected.regions))
 
 
 def test_proposals_of_a_48_megapixel_image_take_memory_in_proportion_to_their_objects():
@@ -58,12 +60,23 @@ def test_proposals_of_a_48_megapixel_image_take_memory_in_proportion_to_their_ob
     assert 0 < len(kept) <= 200 and kept.size == size
 
 
-def test_full_size_masks_are_still_given_to_old_callers():
-    masks = blob_masks(3, 60, 80)
-    proposals = Proposals(masks, torch.zeros(3, 4), torch.ones(3))
-    assert torch.equal(proposals.masks, masks)
+def test_regions_round_trip_full_size_masks_and_their_operations_read_the_crops():
+    masks = blob_masks(5, 61, 83)
+    masks[2] = False  # an empty mask keeps a 0x0 crop
     regions = MaskRegions.from_masks(masks)
-    assert torch.equal(regions.all_full(), masks) and regions.areas().tolist() == masks.flatten(1).sum(1).tolist()
+    assert torch.equal(full_masks(regions), masks) and regions.size == (61, 83)
+    assert regions.areas().tolist() == masks.flatten(1).sum(1).tolist()
+    assert torch.equal(MaskRegions.from_masks(list(masks.numpy()), (61, 83)).offsets, regions.offsets)
+    for step in (1, 3, 4):
+        assert np.array_equal(regions.grid(step), masks[:, ::step, ::step].numpy())
+    truth = masks[0] | masks[1]
+    expected = (masks & truth).flatten(1).sum(1) / (masks | truth).flatten(1).sum(1)
+    torch.testing.assert_close(regions.ious(truth), expected.double())
+    both = MaskRegions.cat([regions.select(torch.tensor([3, 4])), regions.select(torch.tensor([0]))])
+    assert torch.equal(full_masks(both), masks[[3, 4, 0]])
+    proposals = Proposals.from_masks(masks, torch.arange(5.0))
+    assert len(proposals) == 4 and proposals.scores.tolist() == [0.0, 1.0, 3.0, 4.0]  # the empty one dropped
+    assert torch.equal(proposals.boxes, boxes_from_masks(masks[[0, 1, 3, 4]]))
 
 
 class ExhaustedSegmenter:

@@ -8,7 +8,7 @@ import torch
 from cnos_runtime import matching
 from cnos_runtime.config import MatchingConfig
 from cnos_runtime.errors import CnosError
-from cnos_runtime.matching import match, object_scores
+from cnos_runtime.scoring.matching import match, object_scores
 
 
 def unit(cosine: float) -> list[float]:

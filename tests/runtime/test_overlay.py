@@ -3,9 +3,11 @@
 import numpy as np
 import pytest
 import torch
+from full_masks import full_masks
 from PIL import Image
 
 from cnos_runtime.config import OverlayConfig
+from cnos_runtime.masks import MaskRegions
 from cnos_runtime.overlay import MASK_OPACITY, draw_overlay, object_colour, save_overlay
 from cnos_runtime.segmenter import Detections
 
@@ -14,7 +16,7 @@ def two_detections():
     masks = torch.zeros(2, 120, 160, dtype=torch.bool)
     masks[0, 40:100, 20:70] = True
     masks[1, 40:100, 100:150] = True
-    return Detections(masks=masks, boxes=torch.tensor([[20.0, 40, 70, 100], [100.0, 40, 150, 100]]),
+    return Detections(MaskRegions.from_masks(masks), boxes=torch.tensor([[20.0, 40, 70, 100], [100.0, 40, 150, 100]]),
                       obj_ids=torch.tensor([1, 4]), scores=torch.tensor([0.87, 0.5]))
 
 
@@ -40,7 +42,7 @@ def test_label_is_drawn_above_the_box():
 
 def test_no_detections_leaves_the_image_unchanged():
     image = np.random.default_rng(0).integers(0, 255, (30, 40, 3), dtype=np.uint8)
-    empty = Detections(masks=torch.zeros(0, 30, 40, dtype=torch.bool), boxes=torch.zeros(0, 4),
+    empty = Detections(MaskRegions.empty((30, 40)), boxes=torch.zeros(0, 4),
                        obj_ids=torch.zeros(0, dtype=torch.int64), scores=torch.zeros(0))
     assert np.array_equal(draw_overlay(image, empty), image)
 
@@ -61,12 +63,12 @@ def scene_detections(height: int, width: int):
         x1, y1 = x0 + width // 6, y0 + height // 4
         masks[index, y0:y1, x0:x1] = True
         boxes.append([x0, y0, x1, y1])
-    return Detections(masks=masks, boxes=torch.tensor(boxes, dtype=torch.float32),
+    return Detections(MaskRegions.from_masks(masks), boxes=torch.tensor(boxes, dtype=torch.float32),
                       obj_ids=torch.tensor([1, 2, 5, 1, 2, 5]), scores=torch.tensor([0.9, 0.6, 0.8, 0.3, 0.2, 0.4]))
 
 
 def tinted(overlay, image, detections, index):
-    rows, cols = np.nonzero(detections.masks[index].numpy())
+    rows, cols = np.nonzero(full_masks(detections.regions)[index].numpy())
     return (overlay[rows[len(rows) // 2], cols[len(cols) // 2]] != image[0, 0]).any()
 
 

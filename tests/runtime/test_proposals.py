@@ -5,6 +5,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+from full_masks import full_masks
 from PIL import Image
 from skimage.draw import disk
 
@@ -36,10 +37,11 @@ def two_object_image(height=240, width=320):
 
 def assert_well_formed(proposals: Proposals, image: np.ndarray) -> None:
     count = len(proposals)
-    assert proposals.masks.dtype == torch.bool and proposals.masks.shape == (count, *image.shape[:2])
+    masks = full_masks(proposals.regions)
+    assert masks.dtype == torch.bool and masks.shape == (count, *image.shape[:2])
     assert proposals.boxes.shape == (count, 4) and proposals.scores.shape == (count,)
-    assert proposals.masks.flatten(1).any(dim=1).all()
-    assert torch.equal(proposals.boxes, boxes_from_masks(proposals.masks))
+    assert masks.flatten(1).any(dim=1).all()
+    assert torch.equal(proposals.boxes, boxes_from_masks(full_masks(proposals.regions)))
 
 
 def tiny_sam(image_size: int = 256) -> torch.nn.Module:
@@ -126,8 +128,8 @@ def test_classical_finds_both_objects():
     image, (disc, box) = two_object_image()
     proposals = build_proposer("classical")(image)
     assert_well_formed(proposals, image)
-    assert mask_iou(proposals.masks, disc).max() >= 0.9
-    assert mask_iou(proposals.masks, box).max() >= 0.9
+    assert mask_iou(full_masks(proposals.regions), disc).max() >= 0.9
+    assert mask_iou(full_masks(proposals.regions), box).max() >= 0.9
 
 
 def test_classical_on_a_blank_image_proposes_nothing():
@@ -214,7 +216,7 @@ def test_gt_proposer_reads_the_visible_masks(tmp_path):
     layout = write_gt_scene(tmp_path, [disc, box])
     proposals = build_proposer("gt", config=layout)(image, scene_id=1, image_id=3)
     assert_well_formed(proposals, image)
-    assert torch.equal(proposals.masks, torch.from_numpy(np.stack([disc, box])))
+    assert torch.equal(full_masks(proposals.regions), torch.from_numpy(np.stack([disc, box])))
     with pytest.raises(CnosError, match="no annotations for image 4"):
         build_proposer("gt", config=layout)(image, scene_id=1, image_id=4)
 

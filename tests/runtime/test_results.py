@@ -5,9 +5,11 @@ import json
 import numpy as np
 import pytest
 import torch
+from full_masks import full_masks
 from pycocotools import mask as mask_utils
 
 from cnos_runtime.errors import CnosError
+from cnos_runtime.masks import MaskRegions
 from cnos_runtime.results import (
     detection_entries,
     mask_to_bbox,
@@ -53,7 +55,7 @@ def detections(height=20, width=30):
     masks = torch.zeros(2, height, width, dtype=torch.bool)
     masks[0, 5:9, 10:21] = True
     masks[1, 0:3, 0:2] = True
-    return Detections(masks=masks, boxes=torch.tensor([[10.0, 5, 21, 9], [0.0, 0, 2, 3]]),
+    return Detections(MaskRegions.from_masks(masks), boxes=torch.tensor([[10.0, 5, 21, 9], [0.0, 0, 2, 3]]),
                       obj_ids=torch.tensor([7, 2]), scores=torch.tensor([0.9, 0.4]),
                       timings={"proposals": 0.5, "descriptors": 0.25, "matching": 0.125})
 
@@ -65,7 +67,7 @@ def test_entries_carry_ids_score_bbox_segmentation_and_one_time_per_image():
     assert {entry["time"] for entry in entries} == {0.875}
     assert all(entry["scene_id"] == 48 and entry["image_id"] == 3 for entry in entries)
     assert entries[1]["bbox"] == [0, 0, 2, 3]
-    assert np.array_equal(decode(entries[0]["segmentation"]), detections().masks[0].numpy())
+    assert np.array_equal(decode(entries[0]["segmentation"]), full_masks(detections().regions)[0].numpy())
     json.dumps(entries)  # plain JSON types only
 
 

@@ -6,9 +6,11 @@ import torch
 
 pytest.importorskip("open3d")
 
+from full_masks import full_masks
+
 from cnos_runtime.config import ClassicalConfig, RgbdConfig
 from cnos_runtime.errors import CnosError
-from cnos_runtime.proposals import boxes_from_masks, build_proposer
+from cnos_runtime.proposals import PROPOSERS, boxes_from_masks, build_proposer
 
 TABLE = (150, 140, 120)
 # name: (rows, cols, height above the table in mm, colour). `blue` and `green` touch and are equally tall.
@@ -53,18 +55,18 @@ def tabletop(width=320, objects=OBJECTS, tilt=20.0):
 
 def ious(proposals, truth: np.ndarray) -> torch.Tensor:
     truth = torch.from_numpy(truth)
-    return (proposals.masks & truth).flatten(1).sum(1) / (proposals.masks | truth).flatten(1).sum(1)
+    return proposals.regions.ious(truth).float()
 
 
 def best_mask(proposals, truth: np.ndarray) -> np.ndarray:
-    return proposals.masks[ious(proposals, truth).argmax()].numpy()
+    return full_masks(proposals.regions)[ious(proposals, truth).argmax()].numpy()
 
 
 def test_each_object_is_proposed_and_touching_ones_are_cut_by_colour():
     image, depth, K, truth = tabletop()
     proposals = build_proposer("rgbd")(image, depth=depth, K=K)
-    assert proposals.masks.shape[1:] == image.shape[:2]
-    assert torch.equal(proposals.boxes, boxes_from_masks(proposals.masks))
+    assert full_masks(proposals.regions).shape[1:] == image.shape[:2]
+    assert torch.equal(proposals.boxes, boxes_from_masks(full_masks(proposals.regions)))
     for name, mask in truth.items():
         assert ious(proposals, mask).max() >= 0.95, name
     # blue and green are one cluster in 3D: proposed whole, and as colour parts that score less.
@@ -112,7 +114,7 @@ def test_a_bare_table_and_a_floor_seen_through_a_hole_in_it_propose_nothing():
 def test_large_images_are_clustered_small_and_masks_come_back_at_full_resolution():
     image, depth, K, truth = tabletop(width=640)
     proposals = build_proposer("rgbd", config=RgbdConfig(input_width=320))(image, depth=depth, K=K)
-    assert proposals.masks.shape[1:] == (480, 640)
+    assert full_masks(proposals.regions).shape[1:] == (480, 640)
     for name, mask in truth.items():
         assert ious(proposals, mask).max() >= 0.9, name
 
@@ -121,19 +123,20 @@ def test_the_same_input_gives_the_same_proposals():
     image, depth, K, _ = tabletop()
     proposer = build_proposer("rgbd")
     first, second = proposer(image, depth=depth, K=K), proposer(image, depth=depth, K=K)
-    assert torch.equal(first.masks, second.masks) and torch.equal(first.scores, second.scores)
+    assert torch.equal(full_masks(first.regions), full_masks(second.regions))
+    assert torch.equal(first.scores, second.scores)
 
 
 def test_the_union_with_classical_keeps_every_rgbd_mask_and_no_duplicates():
     image, depth, K, _ = tabletop()
     rgbd = build_proposer("rgbd")(image, depth=depth, K=K)
     union_proposer = build_proposer("rgbd+classical")
-    assert union_proposer.needs_depth
+    assert PROPOSERS["rgbd+classical"].needs_depth
     union = union_proposer(image, depth=depth, K=K)
     classical = build_proposer("classical", config=ClassicalConfig())(image)
     assert len(rgbd) < len(union) <= len(rgbd) + len(classical)
-    assert torch.equal(union.masks[: len(rgbd)], rgbd.masks)
-    grid = union.masks[:, ::4, ::4].flatten(1).float()
+    assert torch.equal(full_masks(union.regions)[: len(rgbd)], full_masks(rgbd.regions))
+    grid = full_masks(union.regions)[:, ::4, ::4].flatten(1).float()
     inter = grid @ grid.T
     area = inter.diagonal()
     iou = inter / (area[:, None] + area[None, :] - inter).clamp(min=1)
@@ -150,7 +153,7 @@ def test_proposers_ignore_context_they_do_not_use(name):
 def test_missing_or_bad_depth_and_intrinsics_are_clear_errors():
     image, depth, K, _ = tabletop()
     proposer = build_proposer("rgbd")
-    assert proposer.needs_depth
+    assert PROPOSERS["rgbd"].needs_depth
     with pytest.raises(CnosError, match="needs depth and camera intrinsics"):
         proposer(image)
     with pytest.raises(CnosError, match="needs depth"):

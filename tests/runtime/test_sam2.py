@@ -4,6 +4,7 @@ checkpoints in the official key layout written here, and a checkpoint with wrong
 import numpy as np
 import pytest
 import torch
+from full_masks import full_masks
 
 from cnos_runtime.config import Sam2Config
 from cnos_runtime.errors import CnosError
@@ -33,8 +34,8 @@ def test_random_tiny_sam2_proposes_full_size_masks(tiny):
     image = np.kron(rng.integers(0, 256, (6, 8, 3)), np.ones((20, 20, 1))).astype(np.uint8)  # 120 x 160
     proposals = Sam2Proposer(tiny, Sam2Config(model_type="hiera_t", **FAST))(image)
     assert len(proposals) >= 1
-    assert proposals.masks.dtype == torch.bool and proposals.masks.shape[1:] == (120, 160)
-    assert torch.equal(proposals.boxes, boxes_from_masks(proposals.masks))
+    assert full_masks(proposals.regions).dtype == torch.bool and full_masks(proposals.regions).shape[1:] == (120, 160)
+    assert torch.equal(proposals.boxes, boxes_from_masks(full_masks(proposals.regions)))
     assert proposals.scores.shape == (len(proposals),)
 
 

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from cnos_runtime.masks import MaskRegions
 from cnos_runtime.scoring.scores import (
     appearance_scores,
     depth_translations,
@@ -61,6 +62,7 @@ DEPTH = torch.zeros(6, 8)
 DEPTH[1:4, 2:6] = 100.0
 MASK = torch.zeros(1, 6, 8, dtype=torch.bool)
 MASK[0, 1:4, 2:6] = True
+MASK = MaskRegions.from_masks(MASK)
 MASK_BOX = torch.tensor([[2.0, 1.0, 6.0, 4.0]])
 SQUARE = torch.tensor([[[-4.0, -2.0, 0.0], [4.0, -2.0, 0.0], [4.0, 2.0, 0.0], [-4.0, 2.0, 0.0]]])  # mm
 

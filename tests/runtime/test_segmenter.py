@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+from full_masks import full_masks
 from synthetic_pack import COLOURS, write_pack
 
 from cnos_runtime.bank import Bank, build_bank
@@ -63,13 +64,13 @@ class FixedProposer:
 def test_both_objects_are_found_with_the_right_ids(bank, lite0, scene_proposals):
     image, truth = scene()
     detections = Segmenter(bank, proposer=FixedProposer(scene_proposals), descriptor=lite0).segment(image)
-    assert detections.masks.shape[1:] == image.shape[:2]
+    assert full_masks(detections.regions).shape[1:] == image.shape[:2]
     assert detections.scores.tolist() == sorted(detections.scores.tolist(), reverse=True)
     for obj_id, mask in truth.items():
-        on_object = [index for index, found in enumerate(detections.masks) if iou(found, mask) >= 0.5]
+        on_object = [index for index, found in enumerate(full_masks(detections.regions)) if iou(found, mask) >= 0.5]
         assert on_object, f"no detection on obj {obj_id}"
         assert int(detections.obj_ids[on_object[0]]) == obj_id  # the best detection there has the right id
-        assert iou(detections.masks[on_object[0]], mask) >= 0.9
+        assert iou(full_masks(detections.regions)[on_object[0]], mask) >= 0.9
     green = detections.scores[detections.obj_ids == 5]  # the green object is not in the scene
     assert len(green) == 0 or green.max() < min(detections.scores[detections.obj_ids == o].max() for o in truth)
     assert set(detections.timings) == set(STAGES) and all(t >= 0 for t in detections.timings.values())
@@ -80,7 +81,7 @@ def test_proposal_chunking_does_not_change_the_result(bank, lite0, scene_proposa
     image, _ = scene()
     one = Segmenter(bank, FixedProposer(scene_proposals), lite0, SegmenterConfig(proposal_chunk=1)).segment(image)
     many = Segmenter(bank, FixedProposer(scene_proposals), lite0).segment(image)
-    assert torch.equal(one.obj_ids, many.obj_ids) and torch.equal(one.masks, many.masks)
+    assert torch.equal(one.obj_ids, many.obj_ids) and torch.equal(full_masks(one.regions), full_masks(many.regions))
     assert torch.allclose(one.scores, many.scores, atol=1e-5)
 
 
@@ -94,7 +95,7 @@ def test_matching_config_is_applied(bank, lite0, scene_proposals):
 def test_zero_proposals_give_an_empty_result(bank, lite0):
     blank = np.full((60, 80, 3), 90, np.uint8)
     detections = Segmenter(bank, build_proposer("classical"), lite0).segment(blank)
-    assert len(detections) == 0 and detections.masks.shape == (0, 60, 80)
+    assert len(detections) == 0 and full_masks(detections.regions).shape == (0, 60, 80)
     assert len(detections.obj_ids) == len(detections.scores) == len(detections.boxes) == 0
 
 

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+from full_masks import full_masks
 from synthetic_pack import write_pack
 from test_segmenter import OBJ_IDS, iou, scene
 
@@ -11,11 +12,11 @@ from cnos_runtime.config import SegmenterConfig
 from cnos_runtime.depth import DepthError
 from cnos_runtime.descriptors import build_descriptor
 from cnos_runtime.errors import CnosError
-from cnos_runtime.matching import object_scores
 from cnos_runtime.pack import load_pack
 from cnos_runtime.preprocess import crop_proposals
 from cnos_runtime.proposals import Proposals, build_proposer
 from cnos_runtime.results import detection_entries
+from cnos_runtime.scoring.matching import object_scores
 from cnos_runtime.scoring.scores import FORMULA_RGB, FORMULA_RGBD
 from cnos_runtime.segmenter import Segmenter
 
@@ -51,8 +52,8 @@ def scene_depth():
 class RecordingProposer:
     """Returns fixed proposals and records the context it was called with."""
 
-    def __init__(self, proposals, needs_depth=False):
-        self.proposals, self.calls, self.needs_depth = proposals, [], needs_depth
+    def __init__(self, proposals):
+        self.proposals, self.calls = proposals, []
 
     def __call__(self, image, **context):
         self.calls.append(context)
@@ -63,7 +64,7 @@ def test_sam6d_finds_both_objects_and_names_its_formula(bank, lite0, scene_propo
     image, truth = scene()
     detections = Segmenter(bank, RecordingProposer(scene_proposals), lite0, SAM6D).segment(image)
     for obj_id, mask in truth.items():
-        on_object = [index for index, found in enumerate(detections.masks) if iou(found, mask) >= 0.5]
+        on_object = [index for index, found in enumerate(full_masks(detections.regions)) if iou(found, mask) >= 0.5]
         assert on_object and int(detections.obj_ids[on_object[0]]) == obj_id
     assert detections.formulas == [FORMULA_RGB] * len(detections)
     assert detections.scores.tolist() == sorted(detections.scores.tolist(), reverse=True)
@@ -74,7 +75,7 @@ def test_sam6d_finds_both_objects_and_names_its_formula(bank, lite0, scene_propo
 def test_sam6d_scores_combine_as_sam6d_with_depth(bank, lite0, scene_proposals):
     image, _ = scene()
     segmenter = Segmenter(bank, RecordingProposer(scene_proposals), lite0, SAM6D)
-    result = segmenter.sam6d(image, scene_proposals, scene_depth(), K)
+    result = segmenter.scorer(image, scene_proposals, scene_depth(), K)
     assert len(result.score) > 0
     expected = (result.semantic + result.appearance + result.geometric * result.visible) / (2 + result.visible)
     torch.testing.assert_close(result.score, expected)
@@ -82,7 +83,8 @@ def test_sam6d_scores_combine_as_sam6d_with_depth(bank, lite0, scene_proposals):
     assert ((result.appearance >= 0) & (result.appearance <= 1) & (result.visible >= 0) & (result.visible <= 1)).all()
     assert (result.geometric > 0).any()  # boxes of posed model points overlap the proposals somewhere
     # The semantic score is CNOS's: the aggregated similarity of the kept proposals to their object.
-    query = lite0(crop_proposals(image, scene_proposals.masks[result.proposal_index].numpy(), bank.preprocess_config))
+    kept = full_masks(scene_proposals.regions)[result.proposal_index].numpy()
+    query = lite0(crop_proposals(image, kept, bank.preprocess_config))
     cnos = object_scores(query, bank.descriptors, "mean_top_k", 5)
     torch.testing.assert_close(result.semantic, cnos[torch.arange(len(query)), result.obj_index], atol=1e-4, rtol=0)
     assert (result.semantic > 0.2).all()
@@ -95,7 +97,7 @@ def test_cnos_scoring_ignores_depth_and_passes_it_to_the_proposer(bank, lite0, s
     proposer = RecordingProposer(scene_proposals)
     segmenter = Segmenter(bank, proposer, lite0)
     plain, rgbd = segmenter.segment(image), segmenter.segment(image, depth=scene_depth(), K=K)
-    assert torch.equal(plain.masks, rgbd.masks) and torch.equal(plain.scores, rgbd.scores)
+    assert torch.equal(full_masks(plain.regions), full_masks(rgbd.regions)) and torch.equal(plain.scores, rgbd.scores)
     assert plain.formulas is None and "scoring" not in detection_entries(plain, 0, 0)[0]
     assert proposer.calls[0] == {}
     assert set(proposer.calls[1]) == {"depth", "K"} and proposer.calls[1]["depth"].dtype == np.float32
@@ -103,7 +105,7 @@ def test_cnos_scoring_ignores_depth_and_passes_it_to_the_proposer(bank, lite0, s
 
 
 def test_a_depth_proposer_without_depth_is_refused(bank, lite0, scene_proposals):
-    segmenter = Segmenter(bank, RecordingProposer(scene_proposals, needs_depth=True), lite0)
+    segmenter = Segmenter(bank, RecordingProposer(scene_proposals), lite0, needs_depth=True)
     with pytest.raises(DepthError, match="RecordingProposer proposer needs depth and K"):
         segmenter.segment(scene()[0])
 

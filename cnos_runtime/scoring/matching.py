@@ -8,8 +8,8 @@ import torch
 import torch.nn.functional as F
 from torchvision.ops import batched_nms
 
-from .config import AGGREGATIONS, MatchingConfig
-from .errors import CnosError
+from ..config import AGGREGATIONS, MatchingConfig
+from ..errors import CnosError
 
 # Similarity entries materialised at once (proposals x objects x views); bounds memory for big banks.
 MAX_CHUNK_ELEMENTS = 16_000_000
