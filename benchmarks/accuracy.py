@@ -126,7 +126,7 @@ def evaluate_aggregation(described, bank, aggregation: str, layout, results_path
         nms_boxes = geometry_boxes(proposals.boxes, bank.preprocess_config.geometry)
         result = match(query, bank.descriptors, nms_boxes, config)
         kept = result.proposal_index
-        detections = Detections.from_regions(proposals.regions.select(kept), proposals.boxes[kept],
+        detections = Detections(proposals.regions.select(kept), proposals.boxes[kept],
                                              obj_ids[result.obj_index], result.score.float(), {"proposals": seconds})
         entries += detection_entries(detections, scene_id, im_id)
     if not entries:
@@ -284,20 +284,16 @@ def real_table(work: Path, args) -> None:
         detections = segmenter.segment(image, depth=depth, K=K)
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
         proposals = proposer(proposal_image(image, bank.preprocess_config.geometry), depth=depth, K=K)
-        best = float(mask_ious(proposals.masks, reference).max()) if len(proposals) else 0.0
+        best = float(proposals.regions.ious(reference).max()) if len(proposals) else 0.0
         ours = detections.obj_ids == LM_OBJ_ID
         if ours.any():
             top = int(torch.nonzero(ours)[detections.scores[ours].argmax()])
-            iou, score = float(mask_ious(detections.masks[top : top + 1], reference)[0]), float(detections.scores[top])
+            iou, score = float(detections.regions.ious(reference)[top]), float(detections.scores[top])
             shown = f"{iou:.3f} | {score:.3f}"
         else:
             shown = "no detection | -"
         print(f"| {proposer_name} | {scoring} | {shown} | {best:.3f} | {wall:.1f} ({cpu:.1f}) "
               f"| {os.getloadavg()[0]:.2f} |")
-
-
-def mask_ious(masks: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
-    return (masks & reference).flatten(1).sum(1) / (masks | reference).flatten(1).sum(1).clamp(min=1)
 
 
 TABLES = {"ablation": ablation_table, "scoring": scoring_table, "real": real_table}

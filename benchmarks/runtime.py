@@ -39,7 +39,7 @@ from cnos_runtime.config import MatchingConfig, PreprocessConfig, Sam2Config, Sa
 from cnos_runtime.descriptors import RANDOM_WEIGHTS, build_descriptor  # noqa: E402
 from cnos_runtime.images import load_rgb  # noqa: E402
 from cnos_runtime.memory import fix_mmap_threshold  # noqa: E402
-from cnos_runtime.preprocess import crop_proposals  # noqa: E402
+from cnos_runtime.preprocess import crop_regions  # noqa: E402
 from cnos_runtime.proposals import Proposals, build_proposer  # noqa: E402
 from cnos_runtime.scoring.matching import match  # noqa: E402
 from cnos_runtime.segmenter import STAGES, Segmenter  # noqa: E402
@@ -104,7 +104,7 @@ def synchronize() -> None:
 
 def descriptor_timings(image: np.ndarray, repeats: int, device: str) -> None:
     print(f"\n## Crops + descriptors, 32 masks, dinov2_vits14 (random weights), median of {repeats}, {device}")
-    masks = random_proposals(32, *image.shape[:2]).masks
+    regions = random_proposals(32, *image.shape[:2]).regions
     threads = torch.get_num_threads()
 
     def row(label: str, fn) -> object:
@@ -115,7 +115,8 @@ def descriptor_timings(image: np.ndarray, repeats: int, device: str) -> None:
 
     for count in sorted({1, threads}):
         torch.set_num_threads(count)
-        crops = row(f"crops, {count} thread{'s' if count > 1 else ''}", lambda: crop_proposals(image, masks))
+        crops = row(f"crops, {count} thread{'s' if count > 1 else ''}",
+                    lambda: crop_regions(image, regions.crops, regions.offsets.numpy()))
     torch.set_num_threads(threads)
     descriptor = build_descriptor("dinov2_vits14", weights=RANDOM_WEIGHTS, device=device)
     reference = row("descriptors, float32, chunk 16", lambda: descriptor(crops))

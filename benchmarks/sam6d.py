@@ -138,7 +138,7 @@ def memory_child(path: Path) -> None:
     detections = segmenter.segment(image, depth=depth, K=K)
     print(json.dumps({"rss_before_mb": before, "peak_mb": status_mb("VmHWM"), "load_s": loaded,
                       "detections": len(detections), "timings": detections.timings,
-                      "masks_mb": proposals.masks.numel() / 2**20}))
+                      "masks_mb": sum(crop.numel() for crop in proposals.regions.crops) / 2**20}))
 
 
 def memory() -> None:

@@ -215,7 +215,9 @@ def read_depth(path: str | Path, scale: float = 1.0) -> np.ndarray:
         raise CnosError(f"{path}: depth must be a single-channel image, got shape {depth.shape}")
     if depth.dtype != np.uint16:
         raise CnosError(f"{path}: depth must be a 16-bit PNG (BOP depth), got {depth.dtype} pixels")
-    return depth.astype(np.float32) * np.float32(scale)
+    millimetres = depth.astype(np.float32)
+    millimetres *= np.float32(scale)  # in place: a huge depth map costs one float32 copy
+    return millimetres
 
 
 @dataclass(frozen=True)

@@ -28,11 +28,11 @@ class MaskRegions:
         return len(self.crops)
 
     @classmethod
-    def empty(cls, size: tuple[int, int]) -> MaskRegions:
+    def empty(cls, size: tuple[int, ...]) -> MaskRegions:
         return cls([], torch.zeros((0, 4), dtype=torch.int64), (int(size[0]), int(size[1])))
 
     @classmethod
-    def from_masks(cls, masks: torch.Tensor | Iterable, size: tuple[int, int] | None = None) -> MaskRegions:
+    def from_masks(cls, masks: torch.Tensor | Iterable, size: tuple[int, ...] | None = None) -> MaskRegions:
         """The crops of full-size bool masks to their tight boxes (an empty mask keeps a 0x0 crop): a [N, H, W]
         tensor or any iterable of [H, W] masks (arrays or tensors), read one at a time; `size` is needed
         only when there are none."""
@@ -48,14 +48,14 @@ class MaskRegions:
         return cls(crops, torch.tensor(offsets, dtype=torch.int64).reshape(-1, 4), (int(size[0]), int(size[1])))
 
     @classmethod
-    def from_small_masks(cls, masks: torch.Tensor, size: tuple[int, int]) -> MaskRegions:
+    def from_small_masks(cls, masks: torch.Tensor, size: tuple[int, ...]) -> MaskRegions:
         """Bool masks [N, h, w] at a proposer's resolution resampled to `size` (H, W) as `masks_to_size` does,
         computed only around each mask."""
         if tuple(masks.shape[1:]) == tuple(size):
             return cls.from_masks(masks, size)
         crops, offsets = [], []
         for mask in masks.bool():
-            crop, offset = upsample_region(mask, tuple(size))
+            crop, offset = upsample_region(mask, (int(size[0]), int(size[1])))
             crops.append(crop)
             offsets.append(offset)
         return cls(crops, torch.tensor(offsets, dtype=torch.int64).reshape(-1, 4), (int(size[0]), int(size[1])))
@@ -135,7 +135,7 @@ class Proposals:
         return Proposals(self.regions.select(keep), self.boxes[keep], self.scores[keep])
 
     @classmethod
-    def empty(cls, size: tuple[int, int]) -> Proposals:
+    def empty(cls, size: tuple[int, ...]) -> Proposals:
         """No proposals, for an image of `size` (H, W)."""
         return cls(MaskRegions.empty(size), torch.zeros((0, 4)), torch.zeros(0))
 
@@ -146,13 +146,13 @@ class Proposals:
 
     @classmethod
     def from_masks(cls, masks: torch.Tensor | Iterable, scores: torch.Tensor,
-                   size: tuple[int, int] | None = None) -> Proposals:
+                   size: tuple[int, ...] | None = None) -> Proposals:
         """Proposals from full-size bool masks (a [N, H, W] tensor, or [H, W] masks read one at a time), each
         cropped as it comes; empty masks are dropped, boxes computed from the masks."""
         return cls.of_regions(MaskRegions.from_masks(masks, size), scores)
 
     @classmethod
-    def from_small_masks(cls, masks: torch.Tensor, scores: torch.Tensor, size: tuple[int, int]) -> Proposals:
+    def from_small_masks(cls, masks: torch.Tensor, scores: torch.Tensor, size: tuple[int, ...]) -> Proposals:
         """`from_masks(masks_to_size(masks, size), scores)` computed region by region: bool masks [N, h, w] at
         a proposer's resolution resampled to `size` (H, W) only around each mask."""
         if len(masks) == 0:

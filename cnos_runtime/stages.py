@@ -18,7 +18,6 @@ from __future__ import annotations
 import ast
 import dataclasses
 import importlib
-import pkgutil
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -79,27 +78,32 @@ class StageSpec:
         return self.config(**{option.field: getattr(values, option.dest) for option in self.options})
 
     def option_default(self, option: Option) -> Any:
+        """The default of the config field that `option` sets."""
+        if self.config is None:
+            raise CnosError(f"{option.flag}: the {self.name} stage has options but no config")
         return {item.name: item.default for item in dataclasses.fields(self.config)}[option.field]
 
 
 def defines_spec(source: str) -> bool:
     """Whether module source assigns SPEC or SPECS at its top level."""
     for node in ast.parse(source).body:
-        targets = node.targets if isinstance(node, ast.Assign) else [node.target] \
-            if isinstance(node, ast.AnnAssign) else []
+        targets = node.targets if isinstance(node, ast.Assign) else []
+        if isinstance(node, ast.AnnAssign):
+            targets = [node.target]
         if any(isinstance(target, ast.Name) and target.id in ("SPEC", "SPECS") for target in targets):
             return True
     return False
 
 
 def discover(package: str, path: Iterable[str]) -> dict[str, StageSpec]:
-    """name -> StageSpec of every module of `package` (its `__path__`) that defines SPEC or SPECS, in module
-    name order; two stages of one name are an error."""
+    """name -> StageSpec of every module of `package` (the folders of its `__path__`) that defines SPEC or SPECS,
+    in module name order; two stages of one name are an error."""
     specs: dict[str, StageSpec] = {}
-    for info in sorted(pkgutil.iter_modules(list(path)), key=lambda info: info.name):
-        if info.ispkg or not defines_spec((Path(info.module_finder.path) / f"{info.name}.py").read_text()):
+    files = sorted((file for folder in path for file in Path(folder).glob("*.py")), key=lambda file: file.stem)
+    for file in files:
+        if file.stem.startswith("_") or not defines_spec(file.read_text()):
             continue
-        module = importlib.import_module(f"{package}.{info.name}")
+        module = importlib.import_module(f"{package}.{file.stem}")
         found = getattr(module, "SPECS", ()) or ((module.SPEC,) if hasattr(module, "SPEC") else ())
         for spec in found:
             if spec.name in specs:

@@ -9,14 +9,10 @@ package's modules, which import torch and timm only inside their functions, so l
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from ..errors import CnosError
-from ..lazy import lazy_exports
 from ..stages import discover
-
-if TYPE_CHECKING:
-    from .base import Descriptor
+from .base import RANDOM_WEIGHTS, Descriptor
 
 DEFAULT_DESCRIPTOR = "dinov2_vitl14"
 
@@ -31,7 +27,5 @@ def build_descriptor(name: str = DEFAULT_DESCRIPTOR, weights: str | Path | None 
         raise CnosError(f"unknown descriptor {name!r}; choose one of {', '.join(DESCRIPTORS)}")
     return DESCRIPTORS[name].build(weights=weights, device=device, **options)
 
-
-__getattr__ = lazy_exports(__name__, {"RANDOM_WEIGHTS": "base", "Descriptor": "base"})
 
 __all__ = ["DEFAULT_DESCRIPTOR", "DESCRIPTORS", "RANDOM_WEIGHTS", "Descriptor", "build_descriptor"]

@@ -47,7 +47,7 @@ def build_proposer(name: str = DEFAULT_PROPOSER, weights: Any = None, device: st
     return PROPOSERS[name].build(weights=weights, device=device, config=config, **options)
 
 
-__getattr__ = lazy_exports("cnos_runtime", {name: "masks" for name in (
+__getattr__ = lazy_exports(__name__, {name: "cnos_runtime.masks" for name in (
     "Proposals", "boxes_from_masks", "mask_areas", "masks_to_size")})
 
 __all__ = ["DEFAULT_PROPOSER", "PROPOSERS", "Proposals", "Proposer", "boxes_from_masks", "build_proposer",

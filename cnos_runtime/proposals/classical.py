@@ -21,7 +21,7 @@ import numpy as np
 
 from ..config import ClassicalConfig
 from ..stages import StageSpec
-from .base import check_image, resize_to_width
+from .base import Proposer, check_image, resize_to_width
 
 if TYPE_CHECKING:
     from ..masks import Proposals
@@ -187,7 +187,7 @@ class ClassicalProposer:
         return Proposals.from_small_masks(masks, torch.from_numpy(scores[kept]), image.shape[:2])
 
 
-def build_classical_proposer(weights=None, device: str = "cpu", config: ClassicalConfig | None = None):
+def build_classical_proposer(weights=None, device: str = "cpu", config: ClassicalConfig | None = None) -> Proposer:
     """The weight-free proposer; `weights` and `device` are accepted for the registry and must be unset."""
     if weights is not None:
         from ..errors import CnosError

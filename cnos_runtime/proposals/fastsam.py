@@ -15,7 +15,7 @@ import numpy as np
 from ..config import FastSamConfig
 from ..errors import CnosError
 from ..stages import Checkpoint, Option, StageSpec
-from .base import check_image
+from .base import Proposer, check_image
 
 if TYPE_CHECKING:
     from ..masks import Proposals
@@ -59,7 +59,7 @@ class FastSamProposer:
         return Proposals.from_small_masks(masks, scores, image.shape[:2])
 
 
-def build_fastsam_proposer(weights=None, device: str = "cpu", config: FastSamConfig | None = None):
+def build_fastsam_proposer(weights=None, device: str = "cpu", config: FastSamConfig | None = None) -> Proposer:
     """FastSAM-x from a path or the cache, refused unless an official release or trusted (see the module);
     a missing ultralytics is a clear error naming the extra."""
     from ..weights import check_pinned_pickle, resolve_checkpoint

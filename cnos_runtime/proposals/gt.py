@@ -10,7 +10,7 @@ import numpy as np
 from ..bop_io import DatasetLayout, load_scene_gt, read_mask
 from ..errors import CnosError
 from ..stages import StageSpec
-from .base import check_image
+from .base import Proposer, check_image
 
 if TYPE_CHECKING:
     from ..masks import Proposals
@@ -40,7 +40,7 @@ class GtProposer:
         return Proposals.from_masks((self._mask(scene_id, image_id, gt_id, image.shape[:2]) for gt_id in range(count)),
                                     torch.ones(count), image.shape[:2])
 
-    def _mask(self, scene_id: int, image_id: int, gt_id: int, size: tuple[int, int]) -> np.ndarray:
+    def _mask(self, scene_id: int, image_id: int, gt_id: int, size: tuple[int, ...]) -> np.ndarray:
         path = self.layout.mask_visib_path(scene_id, image_id, gt_id)
         mask = read_mask(path)
         if mask.shape != size:
@@ -48,7 +48,7 @@ class GtProposer:
         return mask
 
 
-def build_gt_proposer(weights=None, device: str = "cpu", config: DatasetLayout | None = None) -> GtProposer:
+def build_gt_proposer(weights=None, device: str = "cpu", config: DatasetLayout | None = None) -> Proposer:
     """The oracle proposer; `config` is the dataset split's DatasetLayout (required), there are no weights."""
     if not isinstance(config, DatasetLayout):
         raise CnosError("the gt proposer needs the dataset: build_proposer('gt', config=DatasetLayout(root, split))")

@@ -29,7 +29,7 @@ from ..config import RgbdConfig
 from ..depth import check_depth
 from ..errors import CnosError
 from ..stages import StageSpec
-from .base import check_image, resize_to_width
+from .base import Proposer, check_image, resize_to_width
 from .classical import DEDUPE_GRID_STEP, deduplicate
 
 if TYPE_CHECKING:
@@ -128,10 +128,10 @@ class RgbdProposer:
         K = K.copy()  # the pixel grid scaled about pixel centres
         K[:2, :2] *= scale
         K[:2, 2] = (K[:2, 2] + 0.5) * scale - 0.5
-        masks, scores = self.propose(small, depth, K)
-        if not masks:
+        found, found_scores = self.propose(small, depth, K)
+        if not found:
             return Proposals.empty(image.shape[:2])
-        masks, scores = np.stack(masks), np.asarray(scores, dtype=np.float32)
+        masks, scores = np.stack(found), np.asarray(found_scores, dtype=np.float32)
         kept = deduplicate(masks[:, ::DEDUPE_GRID_STEP, ::DEDUPE_GRID_STEP], scores, config.dedupe_iou,
                            config.max_proposals)
         return Proposals.from_small_masks(torch.from_numpy(masks[kept]), torch.from_numpy(scores[kept]),
@@ -161,8 +161,8 @@ class RgbdProposer:
         if standing.sum() < config.cluster_min_points:
             return [], []
         eps = config.cluster_eps_px * float(np.median(z[standing])) / float(np.mean(K.diagonal()[:2]))
-        cluster_ids = np.asarray(cloud.select_by_index(np.flatnonzero(standing)).cluster_dbscan(
-            eps=eps, min_points=config.cluster_min_points))
+        standing_cloud = cloud.select_by_index(np.flatnonzero(standing))  # type: ignore[arg-type]  # pybind takes arrays
+        cluster_ids = np.asarray(standing_cloud.cluster_dbscan(eps=eps, min_points=config.cluster_min_points))
         label_map = np.full(depth.shape, -1, dtype=np.int64)
         label_map[rows[standing], cols[standing]] = cluster_ids
         unassigned = ~valid
@@ -196,7 +196,7 @@ class RgbdProposer:
         return masks, scores
 
 
-def build_rgbd_proposer(weights=None, device: str = "cpu", config: RgbdConfig | None = None) -> RgbdProposer:
+def build_rgbd_proposer(weights=None, device: str = "cpu", config: RgbdConfig | None = None) -> Proposer:
     """The depth proposer; `weights` and `device` are accepted for the registry and must be unset."""
     if weights is not None:
         raise CnosError(f"the rgbd proposer uses no weights, but got {weights}")

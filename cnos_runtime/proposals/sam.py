@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING
 from ..config import SAM_MODEL_TYPES, SamConfig
 from ..errors import CnosError
 from ..stages import Checkpoint, Option, StageSpec
+from .base import Proposer
 from .generator import GeneratorProposer
 
 if TYPE_CHECKING:
@@ -41,7 +42,7 @@ def load_sam(model_type: str, checkpoint, device: str = "cpu") -> torch.nn.Modul
     return sam.to(device).eval()
 
 
-def build_sam_proposer(weights=None, device: str = "cpu", config: SamConfig | None = None) -> GeneratorProposer:
+def build_sam_proposer(weights=None, device: str = "cpu", config: SamConfig | None = None) -> Proposer:
     """SAM (ViT-H unless `config.model_type` says vit_l / vit_b); weights from a path or the cache."""
     from ..weights import resolve_checkpoint
 

@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING
 from ..config import SAM2_MODEL_TYPES, Sam2Config
 from ..errors import CnosError
 from ..stages import Checkpoint, Option, StageSpec
+from .base import Proposer
 from .generator import GeneratorProposer
 
 if TYPE_CHECKING:
@@ -68,7 +69,7 @@ def load_sam2(model_type: str, checkpoint, device: str = "cpu", image_size: int 
     return model.to(device).eval()
 
 
-def build_sam2_proposer(weights=None, device: str = "cpu", config: Sam2Config | None = None) -> GeneratorProposer:
+def build_sam2_proposer(weights=None, device: str = "cpu", config: Sam2Config | None = None) -> Proposer:
     """SAM 2.1 (hiera large unless `config.model_type` says hiera_t / hiera_s / hiera_b+); weights from a
     path or the cache."""
     from ..weights import resolve_checkpoint

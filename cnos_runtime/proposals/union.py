@@ -48,7 +48,7 @@ class UnionProposer:
 
 
 def build_rgbd_classical_proposer(weights=None, device: str = "cpu",
-                                  config: tuple[RgbdConfig, ClassicalConfig] | None = None) -> UnionProposer:
+                                  config: tuple[RgbdConfig, ClassicalConfig] | None = None) -> Proposer:
     """`rgbd` then `classical`; `config` is (RgbdConfig, ClassicalConfig) or None for both defaults, and the
     union is de-duplicated with the rgbd config's `dedupe_iou` and `max_proposals`."""
     if weights is not None:

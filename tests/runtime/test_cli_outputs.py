@@ -37,7 +37,7 @@ def no_work(monkeypatch):
         raise AssertionError("the segmenter was built before the checks")
 
     monkeypatch.setattr(segment, "segmenter_from_args", refuse)
-    monkeypatch.setattr(infer_bop, "segmenter_from_args", refuse)
+    monkeypatch.setattr(infer_bop, "dataset_segmenter", refuse)
 
 
 def one_error_line(capsys) -> str:

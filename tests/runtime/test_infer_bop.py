@@ -83,3 +83,30 @@ def test_bad_method_name_and_missing_targets(dataset_and_bank, tmp_path):
         infer(root, "--bank", bank, "--proposals", "gt", "--method", "my_method", "--out", tmp_path)
     with pytest.raises(CnosError, match="nope.json: file not found"):
         infer(root, "--bank", bank, "--proposals", "gt", "--method", "m", "--out", tmp_path, "--targets", "nope.json")
+
+
+def resume_settings(root, bank, out, *extra) -> dict:
+    parser = argparse.ArgumentParser()
+    infer_command.add_arguments(parser)
+    args = parser.parse_args([str(a) for a in (root, "--bank", bank, "--method", "cnos", "--out", out, *extra)])
+    return infer_command.checkpoint_settings(args)
+
+
+@pytest.mark.parametrize("first, second, changed", [
+    (["--proposals", "sam2", "--sam2-model", "hiera_t"], ["--proposals", "sam2", "--sam2-model", "hiera_l"],
+     "proposer_config"),
+    (["--proposals", "sam2"], ["--proposals", "sam2", "--half"], "half"),
+    (["--proposals", "sam", "--sam-model", "vit_b"], ["--proposals", "sam"], "proposer_config"),
+    (["--proposals", "classical"], ["--proposals", "classical", "--scoring", "sam6d"], "config"),
+])
+def test_resume_refuses_checkpoints_made_with_another_model_or_precision(dataset_and_bank, tmp_path, first, second,
+                                                                         changed):
+    from cnos_runtime.checkpoints import Checkpoints
+    from cnos_runtime.errors import CnosError
+
+    root, bank = dataset_and_bank
+    out = tmp_path / "cnos_synth-test.json"
+    Checkpoints(out, resume_settings(root, bank, tmp_path, *first))  # a stopped run's settings.json
+    Checkpoints(out, resume_settings(root, bank, tmp_path, *first), resume=True)  # the same run resumes
+    with pytest.raises(CnosError, match=rf"checkpoints were made with other settings \(.*\b{changed}\b"):
+        Checkpoints(out, resume_settings(root, bank, tmp_path, *second), resume=True)

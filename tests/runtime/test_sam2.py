@@ -78,3 +78,14 @@ def test_official_sam2_checkpoints_are_known():
         assert len(checkpoint.sha256) == 64 and int(checkpoint.sha256, 16) >= 0
     with pytest.raises(CnosError, match="model_type"):
         Sam2Config(model_type="hiera_xl")
+
+
+def test_sam2_takes_the_segmenters_context_and_ignores_depth(tiny):
+    """The Segmenter passes depth= and K= to every proposer (with --depth, or sam6d scoring on RGB-D data)."""
+    rng = np.random.default_rng(0)
+    image = np.kron(rng.integers(0, 256, (6, 8, 3)), np.ones((20, 20, 1))).astype(np.uint8)  # 120 x 160
+    proposer = Sam2Proposer(tiny, Sam2Config(model_type="hiera_t", **FAST))
+    plain = proposer(image)
+    with_depth = proposer(image, depth=np.full((120, 160), 500.0, np.float32), K=np.eye(3), scene_id=1, image_id=2)
+    assert len(plain) >= 1 and torch.equal(full_masks(plain.regions), full_masks(with_depth.regions))
+    assert torch.equal(plain.scores, with_depth.scores)
