@@ -59,6 +59,7 @@ from cnos_runtime.proposals import build_proposer  # noqa: E402
 from cnos_runtime.proposals.filter import filter_proposals  # noqa: E402
 from cnos_runtime.results import detection_entries, write_results_atomic  # noqa: E402
 from cnos_runtime.scoring import SCORERS  # noqa: E402
+from cnos_runtime.scoring.base import describe  # noqa: E402
 from cnos_runtime.scoring.matching import match  # noqa: E402
 from cnos_runtime.segmenter import Detections, Segmenter  # noqa: E402
 
@@ -112,7 +113,7 @@ def describe_proposals(segmenter: Segmenter, layout, proposer_name: str, propose
         geometry = segmenter.preprocess.geometry
         image = proposal_image(image, geometry)
         proposals = filter_proposals(proposer(image, **context), segmenter.config.proposal_filter, geometry)
-        query = segmenter.describe(image, proposals.regions)
+        query = describe(segmenter.descriptor, image, proposals, segmenter.preprocess, segmenter.config.proposal_chunk)
         described.append((scene_id, im_id, proposals, query, time.perf_counter() - start))
     return described
 

@@ -64,20 +64,21 @@ def _fetch(url: str, out, progress: bool) -> None:
 
 
 def download(checkpoint: Checkpoint, destination: Path, progress: bool = True) -> Path:
-    """Download into a temporary sibling, check the sha256, then rename into place; Ctrl+C leaves nothing."""
-    try:
-        with atomic_path(destination, suffix=".part") as temp:
-            with temp.open("wb") as out:
+    """Download into a temporary sibling, check the sha256, then rename into place; Ctrl+C leaves nothing. A
+    network failure names the URL; a failed write (a full disk) names `destination` (`atomic_path`)."""
+    with atomic_path(destination, suffix=".part") as temp:
+        with temp.open("wb") as out:
+            try:
                 _fetch(checkpoint.url, out, progress)
-            digest = sha256_file(temp)
-            if digest != checkpoint.sha256:
-                raise CnosError(f"{checkpoint.url}: downloaded file has sha256 {digest}, expected {checkpoint.sha256}; "
-                                "the download is corrupt or the file changed upstream")
-    except (urllib.error.URLError, OSError) as error:
-        raise CnosError(
-            f"{destination}: checkpoint not found and the download from {checkpoint.url} failed ({error}); "
-            f"download it there yourself or pass its path"
-        ) from None
+            except (urllib.error.URLError, ConnectionError, TimeoutError) as error:
+                raise CnosError(
+                    f"{destination}: checkpoint not found and the download from {checkpoint.url} failed ({error}); "
+                    f"download it there yourself or pass its path"
+                ) from None
+        digest = sha256_file(temp)
+        if digest != checkpoint.sha256:
+            raise CnosError(f"{checkpoint.url}: downloaded file has sha256 {digest}, expected {checkpoint.sha256}; "
+                            "the download is corrupt or the file changed upstream")
     return destination
 
 
