@@ -72,11 +72,24 @@ def checkpoint_settings(args: argparse.Namespace) -> dict:
     if not bank.is_file():
         raise CnosError(f"{args.bank}: bank file not found")
     stat = bank.stat()
+    built = flattened(dataset_recipe(args, layout).settings())
     settings = {"dataset": str(Path(args.dataset).resolve()), "split": args.split, "targets": args.targets,
                 "bank": str(bank), "bank_size": stat.st_size, "bank_mtime_ns": stat.st_mtime_ns,
-                "descriptor": args.descriptor, "sensor": args.sensor, **dataset_recipe(args, layout).settings(),
+                "descriptor": args.descriptor, "sensor": args.sensor, **built,
                 "overlays": None if args.vis is None else dataclasses.asdict(overlay_from_args(args))}
     return json.loads(json.dumps(settings))  # as read back from settings.json (tuples are lists there)
+
+
+def flattened(settings: dict, prefix: str = "") -> dict:
+    """Nested settings as one level of dotted keys ("config.matching.threshold"), so that a refusal names the
+    setting that changed."""
+    flat = {}
+    for key, value in settings.items():
+        if isinstance(value, dict):
+            flat.update(flattened(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
 
 
 def check_ray_arguments(args: argparse.Namespace) -> None:

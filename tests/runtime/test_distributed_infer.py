@@ -147,7 +147,7 @@ def test_without_resume_checkpoints_are_discarded_and_other_settings_are_refused
                                                                                   tmp_path):
     root, bank = dataset_and_bank
     checkpoints = stopped_run(root, bank, tmp_path, serial)
-    with pytest.raises(CnosError, match=r"other settings \(threshold\); run without --resume"):
+    with pytest.raises(CnosError, match=r"other settings \(config\.matching\.threshold\); run without --resume"):
         infer(root, bank, tmp_path, "--resume", "--threshold", "0.3")
     assert len(list(checkpoints.folder.glob("0*.json"))) == 3  # refused, nothing deleted
     with pytest.raises(CnosError, match=r"other settings \(overlays\); run without --resume"):
