@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from cnos_reference_inputs import OBJ_IDS, PooledProjection, scene, templates
-from full_masks import full_masks
+from helpers.cnos_reference_inputs import OBJ_IDS, PooledProjection, scene, templates
+from helpers.full_masks import full_masks
 
 from cnos_runtime.bank import Bank
 from cnos_runtime.config import PreprocessConfig, ProposalFilterConfig

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import torch
-from full_masks import full_masks
+from helpers.full_masks import full_masks
 from PIL import Image
 
 from cnos_runtime.batch import ImageJob, segment_images
@@ -45,6 +45,7 @@ def test_a_thin_mask_that_downsampling_skips_is_dropped_as_masks_to_size_drops_i
     assert torch.equal(full_masks(proposals.regions), full_masks(expected.regions))
 
 
+@pytest.mark.slow  # a 48 MP image through the proposal masks: minutes of CPU
 def test_proposals_of_a_48_megapixel_image_take_memory_in_proportion_to_their_objects():
     size = (6000, 8000)
     small = blob_masks(200, 480, 640, seed=1)

@@ -5,7 +5,7 @@ import sys
 import numpy as np
 import pytest
 import torch
-from full_masks import full_masks
+from helpers.full_masks import full_masks
 from PIL import Image
 from skimage.draw import disk
 

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from full_masks import full_masks
+from helpers.full_masks import full_masks
 from pycocotools import mask as mask_utils
 
 from cnos_runtime.errors import CnosError

@@ -6,7 +6,8 @@ import torch
 
 pytest.importorskip("open3d")
 
-from full_masks import full_masks
+
+from helpers.full_masks import full_masks
 
 from cnos_runtime.config import ClassicalConfig, RgbdConfig
 from cnos_runtime.errors import CnosError

@@ -4,7 +4,7 @@ checkpoints in the official key layout written here, and a checkpoint with wrong
 import numpy as np
 import pytest
 import torch
-from full_masks import full_masks
+from helpers.full_masks import full_masks
 
 from cnos_runtime.config import Sam2Config
 from cnos_runtime.errors import CnosError
