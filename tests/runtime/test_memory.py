@@ -79,6 +79,7 @@ print(json.dumps({"small_mb": growth(480, 640), "big_mb": growth(3000, 4000)}))
 """
 
 
+@pytest.mark.slow  # about 25 CPU-seconds
 @pytest.mark.skipif(platform.system() != "Linux", reason="reads /proc/self")
 def test_depth_and_sam6d_on_a_big_image_allocate_nothing_image_sized_per_proposal():
     """The same 30 proposals on a 12 MP image instead of 0.3 MP: the extra peak is the image's copies and
