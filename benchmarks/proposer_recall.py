@@ -39,6 +39,14 @@ REAL = REPO.parent / "shared" / "data" / "real"
 MIN_VISIB = 0.1
 
 
+
+def full_masks(proposals) -> np.ndarray:
+    """Bool [N, H, W] of the proposals' cropped masks."""
+    regions = proposals.regions
+    if len(regions) == 0:
+        return np.zeros((0, *regions.size), dtype=bool)
+    return np.stack([regions.full(index).numpy() for index in range(len(regions))])
+
 def run_proposer(proposer, image: np.ndarray):
     wall, cpu = time.perf_counter(), time.process_time()
     proposals = proposer(proposal_image(image, "cnos"))
@@ -98,7 +106,7 @@ def photos_table(proposers: dict) -> None:
         for label, path, reference in photos:
             image = np.array(Image.open(path).convert("RGB"))
             proposals, wall, cpu = run_proposer(proposer, image)
-            masks = proposals.masks.numpy()
+            masks = full_masks(proposals)
             if masks.shape[1:] != reference.shape:
                 raise SystemExit(f"{path}: image and published mask differ in size")
             best = float(mask_iou(masks, reference[None]).max()) if len(masks) else 0.0
@@ -124,7 +132,7 @@ def rendered_table(proposers: dict, datasets: list[Path], limit: int | None) -> 
                     gt_masks = np.stack([np.array(Image.open(scene / "mask_visib" / f"{int(im_id):06d}_{k:06d}.png"))
                                          > 127 for k in keep]) if keep else np.zeros((0, *image.shape[:2]), bool)
                     boxes = box_iou(proposals.boxes.numpy().astype(np.float64), gt_boxes)
-                    masks = mask_iou(proposals.masks.numpy(), gt_masks)
+                    masks = mask_iou(full_masks(proposals), gt_masks)
                     if boxes.size:
                         box_hits += int((boxes.max(axis=0) >= 0.5).sum())
                         mask_hits += int((masks.max(axis=0) >= 0.5).sum())

@@ -16,7 +16,7 @@
 Proposers are looked up by name in the registry (`--proposers`, default every one of classical, rgbd,
 rgbd+classical and learned that is registered); those needing depth run on the LINEMOD photo only.
 Packs and banks are cached in WORK (default `.bench/real`, git-ignored); results JSON and the figures
-(real-PARTS-PROPOSERS-SCORINGS.json) go there too.
+(real-PARTS-PROPOSERS-tuple(SCORERS).json) go there too.
 Usage: python benchmarks/real.py [--work DIR] [--parts lmo,photos] [--images 20] [--views 42]
        [--proposers classical,learned] [--scorings cnos,sam6d,sam6d+]
 """
@@ -35,13 +35,13 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from accuracy import LM_EXAMPLE, LM_OBJ_ID, Replay, mask_ious, onboarded, published_mask  # noqa: E402
+from accuracy import LM_EXAMPLE, LM_OBJ_ID, Replay, onboarded, published_mask  # noqa: E402
 from scipy import ndimage  # noqa: E402
 from torchvision.ops import box_iou  # noqa: E402
 
 from cnos_runtime import bop_io  # noqa: E402
 from cnos_runtime.bank import build_bank, load_bank, save_bank  # noqa: E402
-from cnos_runtime.config import SCORINGS, SegmenterConfig, segmenter_config  # noqa: E402
+from cnos_runtime.config import SegmenterConfig, segmenter_config  # noqa: E402
 from cnos_runtime.depth import read_camera  # noqa: E402
 from cnos_runtime.descriptors import build_descriptor  # noqa: E402
 from cnos_runtime.evaluation import EvaluationConfig, evaluate  # noqa: E402
@@ -52,6 +52,7 @@ from cnos_runtime.preprocess import proposal_image  # noqa: E402
 from cnos_runtime.proposals import PROPOSERS, build_proposer  # noqa: E402
 from cnos_runtime.proposals.filter import filter_proposals  # noqa: E402
 from cnos_runtime.results import detection_entries, write_results_atomic  # noqa: E402
+from cnos_runtime.scoring import SCORERS  # noqa: E402
 from cnos_runtime.segmenter import Segmenter  # noqa: E402
 
 REAL = REPO.parent / "shared" / "data" / "real"
@@ -180,7 +181,7 @@ def top_detection_iou(detections, obj_id: int, reference: torch.Tensor) -> tuple
     if not ours.any():
         return None, None
     top = int(torch.nonzero(ours)[detections.scores[ours].argmax()])
-    return float(mask_ious(detections.masks[top:top + 1], reference)[0]), float(detections.scores[top])
+    return float(detections.regions.select(torch.tensor([top])).ious(reference)[0]), float(detections.scores[top])
 
 
 def photos_part(work: Path, args, descriptor) -> list[dict]:
@@ -210,7 +211,7 @@ def photos_part(work: Path, args, descriptor) -> list[dict]:
                 if scoring == args.scorings[0]:
                     geometry = bank.preprocess_config.geometry
                     proposals = proposer(proposal_image(image, geometry), depth=depth, K=K)
-                    best = float(mask_ious(proposals.masks, reference).max()) if len(proposals) else 0.0
+                    best = float(proposals.regions.ious(reference).max()) if len(proposals) else 0.0
                 iou, score = top_detection_iou(detections, obj_id, reference)
                 rows.append({"photo": name, "proposer": proposer_name, "scoring": scoring, "top_iou": iou,
                              "top_score": score, "best_proposal_iou": best, "seconds": clock.wall,
@@ -256,10 +257,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--images", type=int, default=20, help="LM-O target images (of 100)")
     parser.add_argument("--views", type=int, default=42)
     parser.add_argument("--proposers", default=",".join(p for p in CANDIDATE_PROPOSERS if p in PROPOSERS))
-    parser.add_argument("--scorings", default=",".join(SCORINGS))
+    parser.add_argument("--scorings", default=",".join(tuple(SCORERS)))
     args = parser.parse_args(argv)
     args.proposers, args.scorings = args.proposers.split(","), args.scorings.split(",")
-    unknown = [p for p in args.proposers if p not in PROPOSERS] + [s for s in args.scorings if s not in SCORINGS]
+    unknown = [p for p in args.proposers if p not in PROPOSERS] + [s for s in args.scorings if s not in tuple(SCORERS)]
     if unknown:
         parser.error(f"unknown proposer or scoring: {', '.join(unknown)}")
     fix_mmap_threshold()

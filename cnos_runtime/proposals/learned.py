@@ -13,14 +13,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
-import torch.nn.functional as F
 
 from ..errors import CnosError
-from .base import Proposals, check_image, resize_to_width
-from .learned_net import ProposerNet
+from ..stages import StageSpec
+from .base import Proposer, check_image, resize_to_width
+
+if TYPE_CHECKING:
+    from ..masks import Proposals
+    from .learned_net import ProposerNet
 
 WEIGHTS_DIR = Path(__file__).with_name("weights")
 WEIGHTS_FILE = WEIGHTS_DIR / "proposer_lite0.safetensors"
@@ -53,6 +56,7 @@ def load_proposer_net(weights: str | Path | None = None) -> tuple[ProposerNet, s
     """The network with the shipped weights (sha256 checked against `weights.SHIPPED`) or those of a
     safetensors file; (the network in eval mode, the file's sha256)."""
     from ..weights import SHIPPED, load_state_dict_safely, sha256_file
+    from .learned_net import ProposerNet
 
     path = Path(weights) if weights is not None else WEIGHTS_FILE
     if not path.is_file():
@@ -73,6 +77,9 @@ def load_proposer_net(weights: str | Path | None = None) -> tuple[ProposerNet, s
 
 def predict(net: ProposerNet, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Foreground and interior-distance probabilities [h, w] at half the image's resolution (uint8 RGB in)."""
+    import torch
+    import torch.nn.functional as F
+
     height, width = image.shape[:2]
     device = next(net.parameters()).device
     x = torch.from_numpy(np.ascontiguousarray(image)).to(device).permute(2, 0, 1)[None].float() / 255.0
@@ -112,7 +119,9 @@ def decode(foreground: np.ndarray, interior: np.ndarray, config: LearnedConfig) 
             score = float(foreground[mask].mean() * interior[mask].max())
             candidates.append((score, mask))
     candidates.sort(key=lambda item: -item[0])
-    kept_masks, kept_scores, kept_boxes = [], [], []
+    kept_masks: list[np.ndarray] = []
+    kept_scores: list[float] = []
+    kept_boxes: list[tuple[int, int, int, int]] = []
     for score, mask in candidates:
         rows, cols = np.nonzero(mask.any(axis=1))[0], np.nonzero(mask.any(axis=0))[0]
         box = (rows[0], rows[-1] + 1, cols[0], cols[-1] + 1)
@@ -142,7 +151,11 @@ class LearnedProposer:
     def __init__(self, net: ProposerNet, weights_sha256: str, config: LearnedConfig):
         self.net, self.weights_sha256, self.config = net, weights_sha256, config
 
-    def __call__(self, image: np.ndarray, **context) -> Proposals:
+    def __call__(self, image: np.ndarray, **context: Any) -> Proposals:
+        import torch
+
+        from ..masks import Proposals
+
         check_image(image)
         size = image.shape[:2]
         resized = resize_to_width(image, self.config.input_width)
@@ -158,7 +171,10 @@ class LearnedProposer:
         return Proposals.from_small_masks(torch.from_numpy(np.stack(masks)), torch.tensor(scores), size)
 
 
-def build_learned_proposer(weights=None, device: str = "cpu", config: LearnedConfig | None = None):
+def build_learned_proposer(weights=None, device: str = "cpu", config: LearnedConfig | None = None) -> Proposer:
     """The shipped learned proposer (or `weights`, a safetensors file of the same network) on `device`."""
     net, digest = load_proposer_net(weights)
     return LearnedProposer(net.to(device), digest, config or LearnedConfig())
+
+
+SPEC = StageSpec(name="learned", build=build_learned_proposer, config=LearnedConfig)
