@@ -14,7 +14,7 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from ..train_proposer.train import TrainConfig
+    from ..train_proposer.config import TrainConfig
 
     defaults = TrainConfig()
     parser.add_argument("data", type=Path, nargs="+", help="folders with rendered datasets")

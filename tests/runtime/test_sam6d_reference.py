@@ -17,8 +17,8 @@ from sam6d_reference_inputs import CROP, PATCH, PROPOSALS, scene
 
 from cnos_runtime.bank import Bank
 from cnos_runtime.config import segmenter_config
+from cnos_runtime.masks import MaskRegions, Proposals
 from cnos_runtime.preprocess import crop_masks
-from cnos_runtime.proposals import Proposals
 from cnos_runtime.scoring.sam6d import Sam6dScorer
 from cnos_runtime.scoring.scores import patch_coverage
 
@@ -55,7 +55,7 @@ def scorer(inputs, scoring):
 
 
 def run(inputs, scoring):
-    proposals = Proposals(inputs["masks"], inputs["boxes"], torch.ones(len(PROPOSALS)))
+    proposals = Proposals(MaskRegions.from_masks(inputs["masks"]), inputs["boxes"], torch.ones(len(PROPOSALS)))
     image = np.zeros((*inputs["depth"].shape, 3), np.uint8)
     return scorer(inputs, scoring)(image, proposals, inputs["depth"].numpy(), inputs["K"].numpy())
 
