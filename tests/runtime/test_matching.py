@@ -5,9 +5,9 @@ import math
 import pytest
 import torch
 
-from cnos_runtime.scoring import matching
 from cnos_runtime.config import MatchingConfig
 from cnos_runtime.errors import CnosError
+from cnos_runtime.scoring import matching
 from cnos_runtime.scoring.matching import match, object_scores
 
 
