@@ -132,7 +132,7 @@ def test_sam6d_geometric_box_truncates_and_has_no_plus_one():
     assert sam6d_geometric_scores(moved, identity, MASK, MASK_BOX, DEPTH, K)[0].tolist() == [0.0]
     assert geometric_scores(moved, identity, MASK, MASK_BOX, DEPTH, K)[0].tolist() == pytest.approx([8 / 12])
     # Its bug is kept fixed: one pair without overlap does not zero the others.
-    two = sam6d_geometric_scores(torch.cat([SQUARE, moved]), identity.expand(2, 3, 3), MASK.expand(2, 6, 8),
+    two = sam6d_geometric_scores(torch.cat([SQUARE, moved]), identity.expand(2, 3, 3), MaskRegions.cat([MASK, MASK]),
                                  MASK_BOX.expand(2, 4), DEPTH, K)[0]
     assert two.tolist() == pytest.approx([0.75, 0.0])
     assert sam6d_box_iou(torch.tensor([[0, 0, 4, 4]]), torch.tensor([[4, 0, 8, 4]])).tolist() == [0.0]  # touching
