@@ -1,0 +1,90 @@
+"""What the pose stage knows of each object: its mesh (renderer), surface points with normals, and its
+templates' poses, intrinsics and image sizes, read once from the template pack."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import CnosError
+from ..pack import TemplatePack, load_pack
+from .render import MeshRenderer, load_mesh
+
+SURFACE_POINTS = 2048
+POINT_SEED = 0
+
+
+@dataclass
+class ObjectModel:
+    """One object: renderer, points/normals [M, 3] (model frame, mm), template R [V, 3, 3], t [V, 3] (mm),
+    K [V, 3, 3], and the diagonal in pixels [V] and centre (u, v) [V, 2] of each template's mask box."""
+
+    obj_id: int
+    model_path: Path
+    renderer: MeshRenderer
+    points: np.ndarray
+    normals: np.ndarray
+    rotations: np.ndarray
+    translations: np.ndarray
+    intrinsics: np.ndarray
+    template_sizes: np.ndarray
+    template_centres: np.ndarray
+
+    @property
+    def diameter(self) -> float:
+        return self.renderer.diameter
+
+
+def surface_points(mesh, count: int = SURFACE_POINTS, seed: int = POINT_SEED) -> tuple[np.ndarray, np.ndarray]:
+    """`count` points and their unit normals sampled uniformly (seeded) on the mesh's surface."""
+    vertices, triangles = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    corners = vertices[triangles]  # [F, 3, 3]
+    cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    areas = np.linalg.norm(cross, axis=1)
+    rng = np.random.default_rng(seed)
+    faces = rng.choice(len(triangles), size=count, p=areas / areas.sum())
+    a, b = rng.random(count), rng.random(count)
+    flip = a + b > 1
+    a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
+    chosen = corners[faces]
+    points = chosen[:, 0] + a[:, None] * (chosen[:, 1] - chosen[:, 0]) + b[:, None] * (chosen[:, 2] - chosen[:, 0])
+    normals = cross[faces] / np.maximum(areas[faces], 1e-12)[:, None]
+    return points, normals
+
+
+def box_size_and_centre(box) -> tuple[float, np.ndarray]:
+    """The diagonal (px) and centre (u, v) of an xyxy box with exclusive max, in pixel-centre coordinates."""
+    x0, y0, x1, y1 = (float(value) for value in box)
+    return float(np.hypot(x1 - x0, y1 - y0)), np.array([(x0 + x1 - 1) / 2, (y0 + y1 - 1) / 2])
+
+
+def mask_box(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """The xyxy box (exclusive max) of a mask's pixels; zeros for an empty mask."""
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if len(rows) == 0:
+        return 0, 0, 0, 0
+    return int(cols[0]), int(rows[0]), int(cols[-1]) + 1, int(rows[-1]) + 1
+
+
+def object_model(pack: TemplatePack, obj_id: int) -> ObjectModel:
+    obj = pack.object(obj_id)
+    mesh = load_mesh(obj.model_path)
+    points, normals = surface_points(mesh)
+    poses = obj.poses
+    boxes = [box_size_and_centre(mask_box(mask)) for mask in obj.load_masks()]
+    return ObjectModel(obj_id, obj.model_path, MeshRenderer(mesh), points, normals, poses[:, :3, :3],
+                       poses[:, :3, 3], obj.K, np.array([size for size, _ in boxes]),
+                       np.stack([centre for _, centre in boxes]))
+
+
+def load_models(pack: TemplatePack | str | Path, obj_ids) -> dict[int, ObjectModel]:
+    """The ObjectModel of each obj id from the pack (CnosError naming the pack or model file when one is
+    missing or cannot be rendered)."""
+    if not isinstance(pack, TemplatePack):
+        pack = load_pack(pack)
+    missing = sorted(set(obj_ids) - set(pack.obj_ids))
+    if missing:
+        raise CnosError(f"{pack.root}: the pack has no model for object(s) {missing}, which the pose stage needs")
+    return {int(obj_id): object_model(pack, int(obj_id)) for obj_id in obj_ids}

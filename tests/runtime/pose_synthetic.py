@@ -1,0 +1,70 @@
+"""A synthetic object for pose tests: an asymmetric mesh (a box with a side block and a post), its ObjectModel
+with templates rendered around it by the pose stage's own renderer, and scenes of it at known poses."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cnos_runtime.pose.models import ObjectModel, box_size_and_centre, mask_box, surface_points
+from cnos_runtime.pose.render import MeshRenderer, Window
+
+K = np.array([[500.0, 0.0, 159.5], [0.0, 500.0, 119.5], [0.0, 0.0, 1.0]])
+SHAPE = (240, 320)
+
+
+def asymmetric_mesh():
+    """Three boxes (mm) merged into one mesh, with no symmetry: a 60x40x20 base, a block on its +x side and a
+    post on its -y corner."""
+    import open3d as o3d
+
+    mesh = o3d.geometry.TriangleMesh()
+    for size, at in (((60, 40, 20), (-30, -20, -10)), ((20, 20, 30), (10, 0, 10)), ((8, 8, 40), (-30, -20, 10))):
+        part = o3d.geometry.TriangleMesh.create_box(*size)
+        part.translate(at)
+        mesh += part
+    return mesh
+
+
+def look_at(direction, distance: float = 400.0) -> tuple[np.ndarray, np.ndarray]:
+    """The pose of a camera on `direction` (from the object) at `distance` mm looking at the origin."""
+    direction = np.asarray(direction, dtype=np.float64)
+    direction = direction / np.linalg.norm(direction)
+    forward = -direction  # camera z, towards the object
+    up = np.array([0.0, 0.0, 1.0]) if abs(forward[2]) < 0.95 else np.array([0.0, 1.0, 0.0])
+    right = np.cross(forward, up)
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    R = np.stack([right, down, forward])  # rows: camera axes in the model frame
+    return R, np.array([0.0, 0.0, distance])
+
+
+def fibonacci(count: int) -> np.ndarray:
+    index = np.arange(count) + 0.5
+    polar, azimuth = np.arccos(1 - 2 * index / count), np.pi * (1 + 5 ** 0.5) * index
+    return np.stack([np.sin(polar) * np.cos(azimuth), np.sin(polar) * np.sin(azimuth), np.cos(polar)], axis=1)
+
+
+def synthetic_model(views: int = 42, obj_id: int = 1) -> ObjectModel:
+    mesh = asymmetric_mesh()
+    renderer = MeshRenderer(mesh)
+    points, normals = surface_points(mesh)
+    rotations, translations, sizes, centres = [], [], [], []
+    for direction in fibonacci(views):
+        R, t = look_at(direction)
+        mask = renderer.depth(R, t, K, Window(0, 0, SHAPE[1], SHAPE[0])) > 0
+        size, centre = box_size_and_centre(mask_box(mask))
+        rotations.append(R), translations.append(t), sizes.append(size), centres.append(centre)
+    return ObjectModel(obj_id, None, renderer, points, normals, np.stack(rotations), np.stack(translations),
+                       np.repeat(K[None], views, axis=0), np.array(sizes), np.stack(centres))
+
+
+def rotation_angle(first: np.ndarray, second: np.ndarray) -> float:
+    """The angle in degrees of the rotation between two rotation matrices."""
+    cosine = (np.trace(first.T @ second) - 1) / 2
+    return float(np.degrees(np.arccos(np.clip(cosine, -1, 1))))
+
+
+def scene(model: ObjectModel, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rendered depth (mm, 0 = background) and mask of the model alone at (R, t)."""
+    depth = model.renderer.depth(R, t, K, Window(0, 0, SHAPE[1], SHAPE[0]))
+    return depth, depth > 0
