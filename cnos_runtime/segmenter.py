@@ -32,8 +32,11 @@ class Detections:
 
     The masks are kept cropped to their boxes (`regions`, as Proposals keep them); `masks` expands them to
     bool [D, H, W] (D x H x W bytes, the expensive path kept for old callers). `Detections(masks, ...)` takes
-    full-size masks, `from_regions` cropped ones.
+    full-size masks, `from_regions` cropped ones. After the pose stage, `poses` holds one
+    `pose.estimate.PoseEstimate` (R, t mm, score, seconds) per detection; else it is None.
     """
+
+    poses = None
 
     def __init__(self, masks: torch.Tensor, boxes: torch.Tensor, obj_ids: torch.Tensor, scores: torch.Tensor,
                  timings: dict[str, float] | None = None, formulas: list[str] | None = None):
@@ -72,9 +75,10 @@ class Segmenter:
     """
 
     def __init__(self, bank, proposer: Callable[..., Proposals], descriptor,
-                 config: SegmenterConfig = SegmenterConfig()):
+                 config: SegmenterConfig = SegmenterConfig(), pose=None):
         bank.check_descriptor(descriptor)
         self.bank, self.proposer, self.descriptor, self.config = bank, proposer, descriptor, config
+        self.pose = pose  # a pose.stage.PoseStage, or None
         self.obj_ids = torch.as_tensor(bank.obj_ids, dtype=torch.int64)
         self.preprocess = bank.preprocess_config
         self.templates = bank.descriptors.to(descriptor.device)  # matched where the descriptors are computed
@@ -102,6 +106,15 @@ class Segmenter:
 
     def segment(self, image: np.ndarray, depth: np.ndarray | None = None, K: np.ndarray | None = None,
                 **context) -> Detections:
+        """Detections of the bank's objects (see `detect`); with a pose stage (`pose`), each with its 6D pose
+        (`Detections.poses`), from depth and K or, without depth, from K alone."""
+        if self.pose is None:
+            return self.detect(image, depth, K, **context)
+        detections = self.detect(image, depth, None if depth is None else K, **context)
+        return self.pose(image, detections, None if depth is None else np.asarray(depth, np.float32), K)
+
+    def detect(self, image: np.ndarray, depth: np.ndarray | None = None, K: np.ndarray | None = None,
+               **context) -> Detections:
         """Detections of the bank's objects in an RGB uint8 HxWx3 image (empty when nothing is proposed).
 
         depth: float32 HxW in mm (0 = missing) aligned with the image; K: its 3x3 intrinsics. Bad depth or K

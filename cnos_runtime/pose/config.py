@@ -12,21 +12,39 @@ class PoseConfig:
     """hypotheses: templates (best descriptor similarity first) each detection's coarse poses come from;
     refine: ICP with depth, the silhouette search without; depth_tolerance: the depth agreement tolerance, a
     fraction of the object's diameter; margin: the window rendered around a detection, a fraction of its box;
-    search_samples / search_evaluations: pixels per render and renders of the RGB-only search;
+    verify_samples: pixels per render when hypotheses are compared; search_samples / search_evaluations:
+    pixels per render and renders of the RGB-only search;
     verify: let the posed model fix the masks (see `pose.masks`)."""
 
     hypotheses: int = 5
     refine: bool = True
     depth_tolerance: float = 0.05
     margin: float = 0.25
+    verify_samples: int = 4096
     search_samples: int = 1600
     search_evaluations: int = 160
     verify: bool = False
 
     def __post_init__(self) -> None:
-        if self.hypotheses < 1 or self.search_evaluations < 1 or self.search_samples < 16:
-            raise CnosError(f"PoseConfig: hypotheses, search_evaluations must be >= 1 and search_samples >= 16, "
-                            f"got {self.hypotheses}, {self.search_evaluations}, {self.search_samples}")
+        if self.hypotheses < 1 or self.search_evaluations < 1 or min(self.search_samples, self.verify_samples) < 16:
+            raise CnosError(f"PoseConfig: hypotheses, search_evaluations must be >= 1 and search_samples, "
+                            f"verify_samples >= 16, got {self.hypotheses}, {self.search_evaluations}, "
+                            f"{self.search_samples}, {self.verify_samples}")
         if not 0 < self.depth_tolerance < 1 or self.margin < 0:
             raise CnosError(f"PoseConfig: depth_tolerance must be in (0, 1) and margin >= 0, got "
                             f"{self.depth_tolerance}, {self.margin}")
+
+
+@dataclass(frozen=True)
+class MaskRules:
+    """How `PoseConfig.verify` uses a pose (see `pose.masks`): accept_score / accept_agreement: the
+    verification score and depth agreement from which the silhouette replaces the mask; split_share /
+    split_pixels: the part of the mask the silhouette leaves that is posed again as another instance;
+    max_splits: how often; floor: score x (floor + (1 - floor) x pose score)."""
+
+    accept_score: float = 0.5
+    accept_agreement: float = 0.6
+    split_share: float = 0.3
+    split_pixels: int = 64
+    max_splits: int = 2
+    floor: float = 0.5

@@ -41,31 +41,44 @@ def mask_window(crop: np.ndarray, offset, window: Window) -> np.ndarray:
     return full[::window.step, ::window.step]
 
 
+def model_box(model: ObjectModel, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> list[float]:
+    """The xyxy box of the posed model's points projected with K."""
+    camera = model.points @ R.T + t
+    uv = camera[:, :2] / np.maximum(camera[:, 2:], 1e-6) * [K[0, 0], K[1, 1]] + K[:2, 2]
+    return [*(uv.min(axis=0) - 0.5), *(uv.max(axis=0) + 1.5)]
+
+
 def estimate_pose(model: ObjectModel, views, crop: np.ndarray, offset, K: np.ndarray, shape: tuple[int, int],
                   depth: np.ndarray | None, config: PoseConfig = PoseConfig()) -> PoseEstimate:
     """The best verified pose of the object `model` for a mask (its crop at xyxy `offset` in an image of
-    `shape`), from the templates `views` (best first); depth float32 HxW mm or None."""
+    `shape`), from the templates `views` (best first); depth float32 HxW mm or None. Hypotheses are compared
+    over the mask's window at a stride (`verify_samples` pixels); the chosen pose is verified at full
+    resolution over the window that holds both the mask and the posed model."""
     start = time.perf_counter()
-    window = Window.around(offset, shape, config.margin)
+    tolerance = config.depth_tolerance * model.diameter
+    window = Window.around(offset, shape, config.margin, config.verify_samples)
     mask = mask_window(crop, offset, window)
     depth_window = None if depth is None else window.sample(depth)
-    tolerance = config.depth_tolerance * model.diameter
     points = None
     if depth is not None:
-        points = trim_outliers(observed_points(depth, mask, K, window), model.diameter)
+        tight = Window.around(offset, shape, 0.0)
+        points = trim_outliers(observed_points(depth, mask_window(crop, offset, tight), K, tight), model.diameter)
     views = [int(view) for view in views[:config.hypotheses]]
     candidates = hypotheses(model, views, K, offset, points)
     coarse = time.perf_counter()
     if config.refine and points is not None and len(points):
         candidates += [icp(model, R, t, points) for R, t in candidates]  # the coarse poses stay candidates
-    checked = [verify(model, R, t, K, window, mask, depth_window, tolerance) for R, t in candidates]
-    best = int(np.argmax([check.score for check in checked]))
+    scores = [verify(model, R, t, K, window, mask, depth_window, tolerance).score for R, t in candidates]
+    best = int(np.argmax(scores))
     R, t = candidates[best]
     if config.refine and points is None:
         search = Window.around(offset, shape, config.margin, config.search_samples)
         R, t, _ = silhouette_search(model, R, t, K, search, mask_window(crop, offset, search),
                                     config.search_evaluations)
-        checked[best] = verify(model, R, t, K, window, mask, None, tolerance)
     refined = time.perf_counter()
-    return PoseEstimate(np.asarray(R), np.asarray(t), checked[best].score, views[best % len(views)],
-                        refined - start, refined - coarse, checked[best])
+    boxes = np.array([list(offset), model_box(model, R, t, K)], dtype=np.float64)
+    final = Window.around([*boxes[:, :2].min(axis=0), *boxes[:, 2:].max(axis=0)], shape, 0.02)
+    checked = verify(model, R, t, K, final, mask_window(crop, offset, final),
+                     None if depth is None else final.sample(depth), tolerance)
+    return PoseEstimate(np.asarray(R), np.asarray(t), checked.score, views[best % len(views)],
+                        time.perf_counter() - start, refined - coarse, checked)

@@ -4,8 +4,10 @@
 - `icp`: Open3D point-to-plane ICP of those points onto the model's surface points (with their normals), from a
   hypothesis, with a Tukey kernel so that background pixels at the mask's border do not pull the pose.
 - `verify`: renders the posed model over the detection's window; its visible silhouette is where the rendered
-  depth is not behind the observed depth (beyond the tolerance); the score is the silhouette's IoU with the
-  mask and, with depth, times the share of the visible rendered pixels whose depth agrees with the observed one.
+  depth is not behind the observed depth (beyond the tolerance). Without depth the score is the silhouette's
+  IoU with the mask; with depth it is the share of the mask the silhouette covers times the share of the
+  visible rendered pixels whose depth agrees with the observed one: the silhouette may leave a partial mask
+  where the depth says the object goes on.
 - `silhouette_search`: without depth, a derivative-free compass search over the 6 pose parameters (rotation
   vector about the object's centre, x/y across the view, log-depth) that maximises the silhouette IoU.
 """
@@ -22,11 +24,13 @@ from .render import Window
 
 @dataclass(frozen=True)
 class Verification:
-    """A posed model checked against a detection: score in [0, 1], the silhouette IoU, the share of visible
-    rendered pixels whose depth agrees (1 without depth), and the visible silhouette over the window."""
+    """A posed model checked against a detection: score in [0, 1], the silhouette's IoU with the mask and the
+    share of the mask it covers, the share of visible rendered pixels whose depth agrees (1 without depth),
+    and the visible silhouette over the window."""
 
     score: float
     iou: float
+    coverage: float
     agreement: float
     silhouette: np.ndarray  # bool [rows, cols] of the window
     window: Window
@@ -94,12 +98,14 @@ def verify(model: ObjectModel, R: np.ndarray, t: np.ndarray, K: np.ndarray, wind
         measured = silhouette & observed
         agrees = measured & (np.abs(depth_window - rendered) <= tolerance)
         agreement = float(agrees.sum() / max(1, measured.sum())) if measured.any() else 0.0
-    union = int((silhouette | mask_window).sum())
-    iou = float((silhouette & mask_window).sum() / union) if union else 0.0
-    return Verification(iou * agreement, iou, agreement, silhouette, window)
+    union, overlap = int((silhouette | mask_window).sum()), int((silhouette & mask_window).sum())
+    iou = overlap / union if union else 0.0
+    coverage = overlap / max(1, int(mask_window.sum()))
+    score = iou if depth_window is None else coverage * agreement
+    return Verification(score, iou, coverage, agreement, silhouette, window)
 
 
-def _rotvec(vector: np.ndarray) -> np.ndarray:
+def rotation_from_vector(vector: np.ndarray) -> np.ndarray:
     angle = np.linalg.norm(vector)
     if angle < 1e-12:
         return np.eye(3)
@@ -112,7 +118,7 @@ def perturbed(model: ObjectModel, R: np.ndarray, t: np.ndarray, parameters: np.n
     """(R, t) moved by 6 parameters: a rotation vector (rad) about the model's centre in the camera frame,
     x and y shifts as fractions of the depth, and the log of a depth factor along the viewing ray."""
     centre = R @ model.points.mean(axis=0) + t
-    turn = _rotvec(parameters[:3])
+    turn = rotation_from_vector(parameters[:3])
     R_new = turn @ R
     centre_new = centre + np.array([parameters[3], parameters[4], 0.0]) * centre[2]
     centre_new = centre_new * np.exp(parameters[5])

@@ -1,0 +1,149 @@
+"""The pose stage on a synthetic asymmetric mesh: rendering, coarse poses, ICP and the silhouette search recover
+a known pose from its rendered depth and mask; verification fixes partial and merged masks."""
+
+import numpy as np
+import pytest
+from pose_synthetic import SHAPE, K, rotation_angle, scene, synthetic_model
+
+from cnos_runtime.errors import CnosError
+from cnos_runtime.pose.coarse import ray, rotation_between, template_pose
+from cnos_runtime.pose.config import MaskRules, PoseConfig
+from cnos_runtime.pose.estimate import estimate_pose
+from cnos_runtime.pose.masks import verified_masks
+from cnos_runtime.pose.models import mask_box
+from cnos_runtime.pose.refine import perturbed, rotation_from_vector
+from cnos_runtime.pose.render import Window, load_mesh
+
+
+@pytest.fixture(scope="module")
+def model():
+    return synthetic_model()
+
+
+def crop_of(mask):
+    box = mask_box(mask)
+    return mask[box[1]:box[3], box[0]:box[2]], list(box)
+
+
+def pose_near_view(model, rng, view):
+    R = rotation_from_vector(rng.normal(size=3) * 0.12) @ model.rotations[view]
+    return R, np.array([rng.uniform(-40, 40), rng.uniform(-30, 30), rng.uniform(360, 480)])
+
+
+def oracle_views(model, R):
+    """Template views by rotation distance to R: what a perfect descriptor ranking gives."""
+    return np.argsort([rotation_angle(view, R) for view in model.rotations])
+
+
+def test_renderer_depth_matches_the_pose(model):
+    R, t = model.rotations[0], np.array([0.0, 0.0, 400.0])
+    depth = model.renderer.depth(R, t, K, Window(0, 0, SHAPE[1], SHAPE[0]))
+    hit = depth > 0
+    assert 500 < hit.sum() < 0.5 * hit.size
+    # every rendered depth is within the model's reach around its origin
+    assert np.all(np.abs(depth[hit] - 400.0) <= np.linalg.norm(model.points, axis=1).max() + 1e-3)
+    # the projected model points fall on rendered pixels
+    camera = model.points @ R.T + t
+    uv = np.round(camera[:, :2] / camera[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]).astype(int)
+    assert hit[uv[:, 1], uv[:, 0]].mean() > 0.9  # the misses are points on the outline
+    np.testing.assert_allclose([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max() + 1, uv[:, 1].max() + 1],
+                               mask_box(hit), atol=1)
+    stepped = model.renderer.depth(R, t, K, Window(0, 0, SHAPE[1], SHAPE[0], 2))
+    np.testing.assert_allclose(stepped, depth[::2, ::2], atol=1e-3)
+
+
+def test_rotation_between_and_template_pose(model):
+    a, b = ray(K, (10.0, 20.0)), ray(K, (300.0, 200.0))
+    np.testing.assert_allclose(rotation_between(a, b) @ a, b, atol=1e-9)
+    np.testing.assert_allclose(rotation_between(a, -a) @ a, -a, atol=1e-9)
+    # the template itself, seen where it was rendered and as big, gives its own pose back
+    view = 3
+    R, t = template_pose(model, view, K, model.template_sizes[view], model.template_centres[view])
+    np.testing.assert_allclose(R, model.rotations[view], atol=1e-9)
+    np.testing.assert_allclose(t, model.translations[view], atol=1e-6)
+    # half as big: twice as far along the same ray
+    _, far = template_pose(model, view, K, model.template_sizes[view] / 2, model.template_centres[view])
+    np.testing.assert_allclose(far, 2 * model.translations[view], atol=1e-6)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_depth_pose_is_recovered(model, seed):
+    rng = np.random.default_rng(seed)
+    R0, t0 = pose_near_view(model, rng, int(rng.integers(len(model.rotations))))
+    depth, mask = scene(model, R0, t0)
+    crop, box = crop_of(mask)
+    estimate = estimate_pose(model, oracle_views(model, R0), crop, box, K, SHAPE, depth)
+    assert rotation_angle(estimate.R, R0) < 2.0
+    assert np.linalg.norm(estimate.t - t0) < 3.0
+    assert estimate.score > 0.9 and estimate.seconds >= estimate.refine_seconds >= 0
+    coarse = estimate_pose(model, oracle_views(model, R0), crop, box, K, SHAPE, depth, PoseConfig(refine=False))
+    assert np.linalg.norm(coarse.t - t0) < 0.15 * t0[2]
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_rgb_pose_is_recovered(model, seed):
+    rng = np.random.default_rng(10 + seed)
+    R0, t0 = pose_near_view(model, rng, int(rng.integers(len(model.rotations))))
+    _, mask = scene(model, R0, t0)
+    crop, box = crop_of(mask)
+    views = oracle_views(model, R0)
+    coarse = estimate_pose(model, views, crop, box, K, SHAPE, None, PoseConfig(refine=False))
+    estimate = estimate_pose(model, views, crop, box, K, SHAPE, None)
+    assert estimate.verification.iou >= coarse.verification.iou
+    assert estimate.verification.iou > 0.85
+    assert rotation_angle(estimate.R, R0) < 25.0
+    assert abs(estimate.t[2] - t0[2]) < 0.1 * t0[2]
+
+
+def test_partial_mask_grows_and_merged_mask_splits(model):
+    rng = np.random.default_rng(5)
+    R0, t0 = pose_near_view(model, rng, 7)
+    depth, mask = scene(model, R0, t0)
+    partial = mask.copy()
+    partial[:, :int(np.median(np.nonzero(mask)[1]))] = False  # the proposal holds the right half only
+    crop, box = crop_of(partial)
+    estimate = estimate_pose(model, oracle_views(model, R0), crop, box, K, SHAPE, depth)
+    [grown] = verified_masks(crop, box, estimate, None, MaskRules())
+    full = np.zeros(SHAPE, bool)
+    full[grown.offset[1]:grown.offset[3], grown.offset[0]:grown.offset[2]] = grown.crop.numpy()
+    assert (full & mask).sum() / (full | mask).sum() > 0.9
+
+    # two instances side by side in one proposal
+    R1, t1 = R0, t0 + np.array([t0[2] * 0.3, 0.0, 0.0])
+    depth1, mask1 = scene(model, R1, t1)
+    both = np.where(mask1 & (~mask | (depth1 < depth)), depth1, depth)
+    merged = mask | mask1
+    crop, box = crop_of(merged)
+    views = oracle_views(model, R0)
+
+    def pose_again(crop, offset):
+        return estimate_pose(model, views, crop, offset, K, SHAPE, both)
+
+    first = estimate_pose(model, views, crop, box, K, SHAPE, both)
+    outputs = verified_masks(crop, box, first, pose_again, MaskRules())
+    assert len(outputs) == 2
+    centres = sorted(float(out.estimate.t[0]) for out in outputs)
+    np.testing.assert_allclose(centres, sorted([t0[0], t1[0]]), atol=5.0)
+
+
+def test_perturbed_zero_is_identity(model):
+    R, t = model.rotations[2], model.translations[2]
+    R1, t1 = perturbed(model, R, t, np.zeros(6))
+    np.testing.assert_allclose(R1, R, atol=1e-12)
+    np.testing.assert_allclose(t1, t, atol=1e-9)
+
+
+def test_bad_model_file_is_named(tmp_path):
+    with pytest.raises(CnosError, match="model file not found"):
+        load_mesh(tmp_path / "none.ply")
+    (tmp_path / "empty.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\nend_header\n")
+    with pytest.raises(CnosError, match="no triangles") as caught:
+        load_mesh(tmp_path / "empty.ply")
+    assert str(tmp_path / "empty.ply") in str(caught.value)
+
+
+def test_config_is_checked():
+    with pytest.raises(CnosError, match="hypotheses"):
+        PoseConfig(hypotheses=0)
+    with pytest.raises(CnosError, match="depth_tolerance"):
+        PoseConfig(depth_tolerance=2.0)
