@@ -26,6 +26,7 @@ from .depth import naming
 from .errors import CnosError
 from .images import load_rgb
 from .overlay import encode_overlay
+from .pose.outputs import add_pose_fields
 from .results import detection_entries, write_results_atomic
 
 
@@ -122,13 +123,17 @@ def segment_job(segmenter, job: ImageJob, pass_image_ids: bool = False,
     context = {"scene_id": job.scene_id, "image_id": job.image_id} if pass_image_ids else {}
     if job.depth_path is not None:
         context.update(depth=read_depth(job.depth_path, job.depth_scale), K=job.K)
+    elif job.K is not None and getattr(segmenter, "pose", None) is not None:
+        context.update(K=job.K)  # RGB-only poses need K
     with naming(job.depth_path):
         detections = segment_or_name_the_image(segmenter, image, job.path, context)
     png = None if overlay is None else encode_overlay(image, detections, segmenter.bank.obj_names, overlay, job.path)
     timing = {"image": str(job.path), "scene_id": job.scene_id, "image_id": job.image_id,
               "detections": len(detections), **detections.timings, "time": detections.seconds}
-    return ImageResult(job.scene_id, job.image_id, detection_entries(detections, job.scene_id, job.image_id), timing,
-                       job.overlay_name, png)
+    entries = detection_entries(detections, job.scene_id, job.image_id)
+    if detections.poses is not None:
+        entries = add_pose_fields(entries, detections)
+    return ImageResult(job.scene_id, job.image_id, entries, timing, job.overlay_name, png)
 
 
 def timing_line(timing: dict) -> str:

@@ -20,21 +20,23 @@ def target_images(targets: list[dict]) -> list[tuple[int, int]]:
 
 
 def dataset_jobs(layout: bop_io.DatasetLayout, images: list[tuple[int, int]], depth: bool = False,
-                 require_depth: bool = False) -> list[ImageJob]:
+                 require_depth: bool = False, camera: bool = False) -> list[ImageJob]:
     """One job per (scene_id, im_id); overlays are named SCENE_IMAGE. With `depth`, jobs carry the image's
-    depth PNG (where it exists; everywhere with `require_depth`), K and depth_scale from scene_camera.json."""
+    depth PNG (where it exists; everywhere with `require_depth`), K and depth_scale from scene_camera.json;
+    with `camera`, every job carries K (with depth or not)."""
     jobs, cameras = [], {}
     for scene_id, im_id in images:
         job = ImageJob(layout.image_path(scene_id, im_id), scene_id, im_id, f"{scene_id:06d}_{im_id:06d}")
         depth_path = layout.depth_path(scene_id, im_id)
-        if depth and (require_depth or depth_path.is_file()):
+        with_depth = depth and (require_depth or depth_path.is_file())
+        if with_depth or camera:
             if scene_id not in cameras:
                 cameras[scene_id] = bop_io.load_scene_camera(layout.scene_camera_path(scene_id))
-            camera = cameras[scene_id].get(im_id)
-            if camera is None:
+            entry = cameras[scene_id].get(im_id)
+            if entry is None:
                 raise CnosError(f"{layout.scene_camera_path(scene_id)}: no entry for image {im_id}")
-            job = ImageJob(job.path, scene_id, im_id, job.overlay_name, depth_path, camera["depth_scale"],
-                           camera["cam_K"])
+            job = ImageJob(job.path, scene_id, im_id, job.overlay_name, depth_path if with_depth else None,
+                           entry["depth_scale"], entry["cam_K"])
         jobs.append(job)
     return jobs
 

@@ -1,5 +1,6 @@
 """Overlay images: the confident detections drawn over the input in per-object colours, with contours, labels
-sized to the image and a legend naming the objects. The results file keeps every detection; only the
+sized to the image and a legend naming the objects; posed detections also get the outline of their posed
+model's visible silhouette in white. The results file keeps every detection; only the
 drawing is selective."""
 
 from __future__ import annotations
@@ -70,6 +71,8 @@ def draw_overlay(image: np.ndarray, detections, names: dict[int, str] | None = N
         contours, _ = cv2.findContours(regions.crops[index].numpy().astype(np.uint8), cv2.RETR_EXTERNAL,
                                        cv2.CHAIN_APPROX_SIMPLE, offset=(x1, y1))
         cv2.drawContours(canvas, contours, -1, colour, thickness)
+        if detections.poses is not None:
+            draw_pose_outline(canvas, detections.poses[index], max(1, thickness // 2))
         x1, y1 = int(detections.boxes[index][0]), int(detections.boxes[index][1])
         draw_label(canvas, f"{obj_id} {score:.2f}", (x1, y1), colour, scale)
     drawn = sorted({int(detections.obj_ids[index]) for index in order})
@@ -77,6 +80,16 @@ def draw_overlay(image: np.ndarray, detections, names: dict[int, str] | None = N
         entries = [(obj_id, f"{obj_id} {(names or {}).get(obj_id, f'obj {obj_id}')}") for obj_id in drawn]
         draw_legend(canvas, entries, scale, regions, order)
     return canvas
+
+
+def draw_pose_outline(canvas: np.ndarray, estimate, thickness: int) -> None:
+    """The outline of a pose estimate's rendered visible silhouette (`pose.refine.Verification`), in white."""
+    window, silhouette = estimate.verification.window, estimate.verification.silhouette
+    if window.step != 1 or not silhouette.any():
+        return
+    contours, _ = cv2.findContours(silhouette.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE,
+                                   offset=(window.x0, window.y0))
+    cv2.drawContours(canvas, contours, -1, (255, 255, 255), thickness, cv2.LINE_AA)
 
 
 def draw_label(canvas: np.ndarray, text: str, corner: tuple[int, int], colour: tuple[int, int, int],

@@ -55,6 +55,12 @@ def add_segmenter_arguments(parser: argparse.ArgumentParser) -> None:
                         help="overlays draw detections scoring at least this (the results keep all)")
     parser.add_argument("--vis-top", type=int, help="overlays draw the best N detections per object instead")
     parser.add_argument("--verbose", action="store_true", help="print per-image stage timings (and traces on errors)")
+    parser.add_argument("--pose", action="store_true",
+                        help="also estimate each detection's 6D pose (R, t) from its templates, refined on depth "
+                             "(ICP) or, without depth, on its silhouette; needs K and the bank's template pack")
+    parser.add_argument("--verify", action="store_true",
+                        help="with --pose: the posed model fixes the masks (grows partial ones, splits merged "
+                             "ones) and weights the scores")
 
 
 def segmenter_from_args(args: argparse.Namespace, bank: Bank, proposer_config=None) -> Segmenter:
@@ -68,9 +74,23 @@ def segmenter_from_args(args: argparse.Namespace, bank: Bank, proposer_config=No
     if proposer_config is None and args.proposals == "fastsam":
         proposer_config = FastSamConfig(trust_checkpoint=args.trust_checkpoint)
     config = segmenter_config(args.scoring, args.threshold, args.aggregation, args.max_dets)
-    return build_segmenter(bank, args.proposals, proposer_config=proposer_config, device=args.device,
-                           proposer_weights=args.proposer_weights, descriptor_weights=args.descriptor_weights,
-                           config=config, half=args.half)
+    segmenter = build_segmenter(bank, args.proposals, proposer_config=proposer_config, device=args.device,
+                                proposer_weights=args.proposer_weights, descriptor_weights=args.descriptor_weights,
+                                config=config, half=args.half)
+    if args.pose:
+        from ..pose.config import PoseConfig
+        from ..pose.stage import PoseStage
+
+        segmenter.pose = PoseStage.for_bank(bank, segmenter.descriptor, PoseConfig(verify=args.verify))
+    return segmenter
+
+
+def check_pose_arguments(args: argparse.Namespace) -> None:
+    """--verify needs --pose."""
+    if args.verify and not args.pose:
+        from ..errors import CnosError
+
+        raise CnosError("--verify needs --pose: the masks are verified by the posed model")
 
 
 def overlay_from_args(args: argparse.Namespace) -> OverlayConfig:

@@ -7,6 +7,8 @@ Each image's results (and overlay, with --vis) are checkpointed as it finishes (
 end the overlays are published into --vis together and the results merged into the results file. `--ray`
 spreads the images over a pool of Ray actors, on this machine or on a cluster; they send the results and
 overlays back to this process, which checkpoints and publishes them as a serial run does.
+`--pose` also writes BOP's pose results METHOD_DATASET-SPLIT.csv beside the segmentation results (from depth
+where the dataset has it, else RGB only with scene_camera.json's K).
 """
 
 from __future__ import annotations
@@ -16,10 +18,17 @@ import dataclasses
 import functools
 from pathlib import Path
 
+from ..atomic import check_writable
 from ..bop_io import TARGETS_FILE
 from ..errors import CnosError
 from ..proposals import PROPOSERS
-from .common import add_segmenter_arguments, check_outputs, overlay_from_args, segmenter_from_args
+from .common import (
+    add_segmenter_arguments,
+    check_outputs,
+    check_pose_arguments,
+    overlay_from_args,
+    segmenter_from_args,
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -49,10 +58,13 @@ def dataset_segmenter(args: argparse.Namespace, layout):
 
 
 def segmenter_jobs(segmenter, layout, images: list[tuple[int, int]]) -> list:
-    """The images' ImageJobs, with depth and K when the segmenter uses them."""
+    """The images' ImageJobs, with depth and K when the segmenter uses them; with a pose stage, depth where the
+    dataset has it and K everywhere."""
     from ..infer_bop import dataset_jobs
 
-    return dataset_jobs(layout, images, depth=segmenter.uses_depth, require_depth=segmenter.needs_depth)
+    pose = getattr(segmenter, "pose", None) is not None
+    return dataset_jobs(layout, images, depth=segmenter.uses_depth or pose, require_depth=segmenter.needs_depth,
+                        camera=pose)
 
 
 def checkpoint_settings(args: argparse.Namespace) -> dict:
@@ -66,7 +78,7 @@ def checkpoint_settings(args: argparse.Namespace) -> dict:
             "proposals": args.proposals, "sam_model": args.sam_model, "proposer_weights": args.proposer_weights,
             "descriptor": args.descriptor, "descriptor_weights": args.descriptor_weights,
             "threshold": args.threshold, "max_dets": args.max_dets, "aggregation": args.aggregation,
-            "scoring": args.scoring, "sensor": args.sensor,
+            "scoring": args.scoring, "sensor": args.sensor, "pose": args.pose, "verify": args.verify,
             "overlays": None if args.vis is None else dataclasses.asdict(overlay_from_args(args))}
 
 
@@ -92,11 +104,16 @@ def run(args: argparse.Namespace) -> int:
     from ..checkpoints import Checkpoints
     from ..images import check_images
     from ..infer_bop import dataset_jobs, results_path, target_images
+    from ..pose.outputs import pose_rows
+    from ..pose_results import write_pose_results
 
     check_ray_arguments(args)
+    check_pose_arguments(args)
     layout = DatasetLayout(args.dataset, args.split, args.sensor)
     out = results_path(args.out, args.method, layout)
     check_outputs(out, args.vis)
+    if args.pose:
+        check_writable(out.with_suffix(".csv"))
     images = target_images(load_targets(layout.targets_path(args.targets)))
     check_images([job.path for job in dataset_jobs(layout, images)])
     checkpoints = Checkpoints(out, checkpoint_settings(args), resume=args.resume)
@@ -119,6 +136,10 @@ def run(args: argparse.Namespace) -> int:
     if args.vis is not None:
         checkpoints.overlays.publish(args.vis)
     write_batch_results(result, out)
+    if args.pose:
+        rows = pose_rows(result.entries)
+        write_pose_results(out.with_suffix(".csv"), rows)
+        print(f"{out.with_suffix('.csv')}: {len(rows)} poses")
     checkpoints.remove()
     print(f"{out}: {len(result.entries)} detections in {len(images)} target images")
     return 0

@@ -2,6 +2,8 @@
 
 `--depth` (one 16-bit PNG per image) with `--camera` (K and depth_scale) adds depth: to the proposer and to
 `--scoring sam6d`'s geometric score. Every depth and camera file is checked before the first image.
+`--pose` adds each detection's 6D pose to its entry (`R` row-major, `t` mm, `pose_score`, `pose_time`); it
+needs `--camera` (K), and uses depth when given.
 
 Images laid out as BOP (`.../SCENE/rgb/IMAGE.png`) take their scene and image ids from the path; any other
 image gets scene 0 and its position on the command line as image id. The timings go next to the results
@@ -17,7 +19,13 @@ from typing import TYPE_CHECKING
 
 from ..errors import CnosError
 from ..proposals import DEFAULT_PROPOSER, PROPOSERS
-from .common import add_segmenter_arguments, check_outputs, overlay_from_args, segmenter_from_args
+from .common import (
+    add_segmenter_arguments,
+    check_outputs,
+    check_pose_arguments,
+    overlay_from_args,
+    segmenter_from_args,
+)
 
 if TYPE_CHECKING:
     from ..batch import ImageJob
@@ -31,11 +39,13 @@ def image_ids(path: Path, position: int) -> tuple[int, int]:
     return (int(found.group(1)), int(found.group(2))) if found else (0, position)
 
 
-def image_jobs(paths: list[Path], depths: list[Path] | None = None, camera: Path | None = None) -> list[ImageJob]:
+def image_jobs(paths: list[Path], depths: list[Path] | None = None, camera: Path | None = None,
+               pose: bool = False) -> list[ImageJob]:
     """One job per path; overlays are named after the file, with the position appended to repeated names.
-    With `depths` (one per image) and `camera`, every file is checked first (CnosError naming it)."""
-    if depths is None and camera is not None:
-        raise CnosError(f"{camera}: --camera is for --depth; give the depth files too")
+    With `depths` (one per image) and `camera`, every file is checked first (CnosError naming it); with `pose`,
+    `camera` alone gives K (RGB-only poses)."""
+    if depths is None and camera is not None and not pose:
+        raise CnosError(f"{camera}: --camera is for --depth (or --pose); give the depth files too")
     from ..batch import ImageJob
     from ..depth import check_depth_files, read_camera
 
@@ -45,6 +55,8 @@ def image_jobs(paths: list[Path], depths: list[Path] | None = None, camera: Path
             raise CnosError(f"{depths[0]}: depth needs the camera intrinsics: add --camera CAM.json")
         K, depth_scale = read_camera(camera)
         check_depth_files(paths, depths, depth_scale)
+    elif camera is not None:
+        K, _ = read_camera(camera)
     jobs, names = [], set()
     for position, path in enumerate(paths):
         name = path.stem if path.stem not in names else f"{path.stem}_{position}"
@@ -70,8 +82,11 @@ def run(args: argparse.Namespace) -> int:
     from ..batch import segment_images, staged_overlays, write_batch_results
     from ..images import check_images
 
+    check_pose_arguments(args)
     check_outputs(args.out, args.vis)
-    jobs = image_jobs(args.images, args.depth, args.camera)
+    if args.pose and args.camera is None:
+        raise CnosError("--pose needs the camera intrinsics: add --camera CAM.json (and --depth for RGB-D poses)")
+    jobs = image_jobs(args.images, args.depth, args.camera, args.pose)
     check_images(args.images)
     segmenter = segmenter_from_args(args, load_bank(args.bank, expected_descriptor=args.descriptor))
     if segmenter.needs_depth and args.depth is None:

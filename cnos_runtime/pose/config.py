@@ -9,7 +9,8 @@ from ..errors import CnosError
 
 @dataclass(frozen=True)
 class PoseConfig:
-    """hypotheses: templates (best descriptor similarity first) each detection's coarse poses come from;
+    """hypotheses: how many of the best templates by descriptor similarity, and as many of those whose coarse
+    pose verifies best (every template's, screened at `screen_samples` pixels), are refined;
     refine: ICP with depth, the silhouette search without; depth_tolerance: the depth agreement tolerance, a
     fraction of the object's diameter; margin: the window rendered around a detection, a fraction of its box;
     verify_samples: pixels per render when hypotheses are compared; search_samples / search_evaluations:
@@ -21,15 +22,16 @@ class PoseConfig:
     depth_tolerance: float = 0.05
     margin: float = 0.25
     verify_samples: int = 4096
+    screen_samples: int = 1024
     search_samples: int = 1600
     search_evaluations: int = 160
     verify: bool = False
 
     def __post_init__(self) -> None:
-        if self.hypotheses < 1 or self.search_evaluations < 1 or min(self.search_samples, self.verify_samples) < 16:
-            raise CnosError(f"PoseConfig: hypotheses, search_evaluations must be >= 1 and search_samples, "
-                            f"verify_samples >= 16, got {self.hypotheses}, {self.search_evaluations}, "
-                            f"{self.search_samples}, {self.verify_samples}")
+        samples = (self.verify_samples, self.screen_samples, self.search_samples)
+        if self.hypotheses < 1 or self.search_evaluations < 1 or min(samples) < 16:
+            raise CnosError(f"PoseConfig: hypotheses and search_evaluations must be >= 1 and the samples >= 16, "
+                            f"got {self.hypotheses}, {self.search_evaluations} and {samples}")
         if not 0 < self.depth_tolerance < 1 or self.margin < 0:
             raise CnosError(f"PoseConfig: depth_tolerance must be in (0, 1) and margin >= 0, got "
                             f"{self.depth_tolerance}, {self.margin}")

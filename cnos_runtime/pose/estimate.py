@@ -48,10 +48,27 @@ def model_box(model: ObjectModel, R: np.ndarray, t: np.ndarray, K: np.ndarray) -
     return [*(uv.min(axis=0) - 0.5), *(uv.max(axis=0) + 1.5)]
 
 
+def screened(model: ObjectModel, views, K, offset, points, crop, shape, depth, tolerance: float,
+             config: PoseConfig) -> tuple[list, list[int]]:
+    """The coarse poses to refine and their views: the `hypotheses` best templates by descriptor similarity
+    (`views`, best first) and the `hypotheses` whose coarse pose verifies best, every template's coarse pose
+    being verified at `screen_samples` pixels."""
+    every = list(range(len(model.rotations)))
+    poses = hypotheses(model, every, K, offset, points)
+    window = Window.around(offset, shape, config.margin, config.screen_samples)
+    mask = mask_window(crop, offset, window)
+    depth_window = None if depth is None else window.sample(depth)
+    scores = [verify(model, R, t, K, window, mask, depth_window, tolerance).score for R, t in poses]
+    chosen = [int(view) for view in views[:config.hypotheses]]
+    chosen += [view for view in np.argsort(scores)[::-1][:config.hypotheses].tolist() if view not in chosen]
+    return [poses[view] for view in chosen], chosen
+
+
 def estimate_pose(model: ObjectModel, views, crop: np.ndarray, offset, K: np.ndarray, shape: tuple[int, int],
                   depth: np.ndarray | None, config: PoseConfig = PoseConfig()) -> PoseEstimate:
     """The best verified pose of the object `model` for a mask (its crop at xyxy `offset` in an image of
-    `shape`), from the templates `views` (best first); depth float32 HxW mm or None. Hypotheses are compared
+    `shape`), from the templates `views` (best first) and the templates that verify best (`screened`); depth
+    float32 HxW mm or None. Refined hypotheses are compared
     over the mask's window at a stride (`verify_samples` pixels); the chosen pose is verified at full
     resolution over the window that holds both the mask and the posed model."""
     start = time.perf_counter()
@@ -63,11 +80,11 @@ def estimate_pose(model: ObjectModel, views, crop: np.ndarray, offset, K: np.nda
     if depth is not None:
         tight = Window.around(offset, shape, 0.0)
         points = trim_outliers(observed_points(depth, mask_window(crop, offset, tight), K, tight), model.diameter)
-    views = [int(view) for view in views[:config.hypotheses]]
-    candidates = hypotheses(model, views, K, offset, points)
+    candidates, views = screened(model, views, K, offset, points, crop, shape, depth, tolerance, config)
     coarse = time.perf_counter()
     if config.refine and points is not None and len(points):
         candidates += [icp(model, R, t, points) for R, t in candidates]  # the coarse poses stay candidates
+        views += views
     scores = [verify(model, R, t, K, window, mask, depth_window, tolerance).score for R, t in candidates]
     best = int(np.argmax(scores))
     R, t = candidates[best]
@@ -80,5 +97,5 @@ def estimate_pose(model: ObjectModel, views, crop: np.ndarray, offset, K: np.nda
     final = Window.around([*boxes[:, :2].min(axis=0), *boxes[:, 2:].max(axis=0)], shape, 0.02)
     checked = verify(model, R, t, K, final, mask_window(crop, offset, final),
                      None if depth is None else final.sample(depth), tolerance)
-    return PoseEstimate(np.asarray(R), np.asarray(t), checked.score, views[best % len(views)],
+    return PoseEstimate(np.asarray(R), np.asarray(t), checked.score, views[best],
                         time.perf_counter() - start, refined - coarse, checked)

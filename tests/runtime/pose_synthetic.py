@@ -68,3 +68,55 @@ def scene(model: ObjectModel, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray,
     """The rendered depth (mm, 0 = background) and mask of the model alone at (R, t)."""
     depth = model.renderer.depth(R, t, K, Window(0, 0, SHAPE[1], SHAPE[0]))
     return depth, depth > 0
+
+
+def shaded(depth: np.ndarray, colour=(200, 120, 40), background=(90, 90, 90)) -> np.ndarray:
+    """An RGB image of a depth map: the object's colour darkened with depth and by its depth edges, over a
+    flat background (something for a descriptor to see)."""
+    hit = depth > 0
+    image = np.empty((*depth.shape, 3), np.uint8)
+    image[:] = background
+    if hit.any():
+        near, far = depth[hit].min(), depth[hit].max()
+        gy, gx = np.gradient(np.where(hit, depth, far))
+        light = 1.0 - 0.5 * (depth - near) / max(far - near, 1e-6) - np.clip(np.abs(gx) + np.abs(gy), 0, 0.4)
+        image[hit] = (np.asarray(colour)[None] * np.clip(light[hit], 0.2, 1.0)[:, None]).astype(np.uint8)
+    return image
+
+
+def write_pose_pack(root, obj_id: int = 1, views: int = 24, size: int = 128):
+    """A template pack of the asymmetric mesh with `views` templates rendered by the pose stage's renderer."""
+    from pathlib import Path
+
+    import open3d as o3d
+    from PIL import Image
+
+    from cnos_runtime import pack
+
+    root = Path(root)
+    mesh = asymmetric_mesh()
+    renderer = MeshRenderer(mesh)
+    K_t = np.array([[150.0, 0.0, (size - 1) / 2], [0.0, 150.0, (size - 1) / 2], [0.0, 0.0, 1.0]])
+    with pack.pack_writer(root) as temp:
+        model = temp / pack.model_file(obj_id)
+        model.parent.mkdir(parents=True)
+        o3d.io.write_triangle_mesh(str(model), mesh, write_ascii=True)
+        folder = temp / pack.object_folder(obj_id)
+        for kind in (pack.RGB_DIR, pack.MASK_DIR, pack.MASK_VISIB_DIR):
+            (folder / kind).mkdir(parents=True)
+        cameras, scene_gt = {}, {}
+        for view_id, direction in enumerate(fibonacci(views)):
+            R, t = look_at(direction)
+            depth = renderer.depth(R, t, K_t, Window(0, 0, size, size))
+            Image.fromarray(shaded(depth, background=(0, 0, 0))).save(folder / pack.view_file(pack.RGB_DIR, view_id))
+            for kind in (pack.MASK_DIR, pack.MASK_VISIB_DIR):
+                Image.fromarray(((depth > 0) * 255).astype(np.uint8)).save(folder / pack.mask_file(kind, view_id))
+            cameras[view_id] = {"cam_K": K_t.ravel(), "depth_scale": 1.0}
+            scene_gt[view_id] = [{"obj_id": obj_id, "cam_R_m2c": R.ravel(), "cam_t_m2c": t}]
+        pack.write_object_files(folder, cameras, scene_gt)
+        objects = [{"obj_id": obj_id, "name": "asymmetric", "model": pack.model_file(obj_id),
+                    "source_sha256": pack.sha256_file(model), "diameter_mm": renderer.diameter, "views": views}]
+        pack.write_manifest(temp, {"created_by": {"tool": "tests", "version": "0"},
+                                   "viewpoints": {"source": "synthetic", "count": views}, "objects": objects},
+                            {obj_id: {"diameter": renderer.diameter}})
+    return root

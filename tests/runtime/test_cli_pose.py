@@ -1,0 +1,99 @@
+"""`cnos segment --pose` and `cnos infer-bop --pose` through the CLI on a synthetic asymmetric object: the poses
+land on the entries and in BOP's pose CSV; bad input is a one-line error with nothing written."""
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+from pose_synthetic import K, look_at, rotation_angle, scene, shaded, synthetic_model, write_pose_pack
+
+from cnos_runtime.cli import main
+from cnos_runtime.pose.refine import rotation_from_vector
+
+DEPTH_SCALE = 0.1
+WALL = 650.0  # mm
+
+
+@pytest.fixture(scope="module")
+def bank_file(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("posebank")
+    pack = write_pose_pack(folder / "pack")
+    out = folder / "lite0.safetensors"
+    assert main(["bank", str(pack), "--descriptor", "efficientnet_lite0", "--out", str(out)]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def truth():
+    R, _ = look_at((0.3, -0.5, 0.8))
+    return rotation_from_vector(np.array([0.05, -0.08, 0.1])) @ R, np.array([25.0, -15.0, 420.0])
+
+
+@pytest.fixture
+def rgbd(tmp_path, truth):
+    depth, mask = scene(synthetic_model(views=4), *truth)
+    Image.fromarray(shaded(depth)).save(tmp_path / "image.png")
+    depth = np.where(mask, depth, WALL)  # the object in front of a wall
+    Image.fromarray(np.round(depth / DEPTH_SCALE).astype(np.uint16)).save(tmp_path / "depth.png")
+    camera = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "depth_scale": DEPTH_SCALE}
+    (tmp_path / "camera.json").write_text(json.dumps(camera))
+    return tmp_path
+
+
+def segment(folder, bank_file, *extra):
+    return main(["segment", str(folder / "image.png"), "--bank", str(bank_file), "--proposals", "classical",
+                 "--threshold", "0.0", "--out", str(folder / "out" / "results.json"), "--pose", *extra])
+
+
+def best_pose(folder):
+    entries = json.loads((folder / "out" / "results.json").read_text())
+    assert entries and all(len(entry["R"]) == 9 and len(entry["t"]) == 3 for entry in entries)
+    best = max(entries, key=lambda entry: entry["score"] * entry["pose_score"])
+    return np.reshape(best["R"], (3, 3)), np.asarray(best["t"]), best
+
+
+def test_segment_pose_with_depth(rgbd, bank_file, truth):
+    assert segment(rgbd, bank_file, "--depth", str(rgbd / "depth.png"), "--camera", str(rgbd / "camera.json"),
+                   "--vis", str(rgbd / "vis")) == 0
+    R, t, best = best_pose(rgbd)
+    assert np.linalg.norm(t - truth[1]) < 10.0
+    assert rotation_angle(R, truth[0]) < 10.0
+    assert best["pose_score"] > 0.7 and best["pose_time"] > 0
+    assert (rgbd / "vis" / "image.png").is_file()
+
+
+def test_segment_pose_rgb_only(rgbd, bank_file, truth):
+    assert segment(rgbd, bank_file, "--camera", str(rgbd / "camera.json")) == 0
+    entries = json.loads((rgbd / "out" / "results.json").read_text())
+    # the detection of the whole object (the proposer also cuts out parts of it): the largest mask
+    whole = max(entries, key=lambda entry: entry["bbox"][2] * entry["bbox"][3])
+    t = np.asarray(whole["t"])
+    assert abs(t[2] - truth[1][2]) < 0.15 * truth[1][2]
+    assert np.linalg.norm(t[:2] / t[2] - truth[1][:2] / truth[1][2]) < 0.03  # the direction of the object
+
+
+def test_pose_needs_the_camera_and_verify_needs_pose(rgbd, bank_file, capsys):
+    assert segment(rgbd, bank_file) == 2
+    assert "--pose needs the camera intrinsics" in capsys.readouterr().err
+    assert main(["segment", str(rgbd / "image.png"), "--bank", str(bank_file), "--proposals", "classical",
+                 "--out", str(rgbd / "out" / "results.json"), "--verify"]) == 2
+    assert "--verify needs --pose" in capsys.readouterr().err
+    assert not (rgbd / "out").exists()
+
+
+@pytest.mark.parametrize("damage, message", [("model", "no triangles"), ("pack", "template pack")])
+def test_missing_or_bad_pack_model_is_one_line_error(rgbd, damage, message, capsys):
+    pack = write_pose_pack(rgbd / "pack", views=4)
+    bank = rgbd / "bank.safetensors"
+    assert main(["bank", str(pack), "--descriptor", "efficientnet_lite0", "--out", str(bank)]) == 0
+    capsys.readouterr()
+    if damage == "model":
+        (pack / "models" / "obj_000001.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\nend_header\n")
+    else:
+        (pack / "pack.json").unlink()
+    assert segment(rgbd, bank, "--camera", str(rgbd / "camera.json")) == 2
+    error = capsys.readouterr().err.strip()
+    assert message in error and len(error.splitlines()) == 1
+    assert ("obj_000001.ply" if damage == "model" else str(pack)) in error
+    assert not (rgbd / "out").exists()
