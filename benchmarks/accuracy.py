@@ -5,14 +5,15 @@
   once per image and reused for every aggregation, so the table isolates each factor.
 - `scoring`: AP for proposers {gt, classical, rgbd, rgbd+classical} x scorings {cnos, sam6d} with
   EfficientNet-Lite0, on `heldout.toml` and the harder `cluttered.toml`, with the median seconds per image of
-  each stage (wall and CPU) and the load average.
+  each stage (wall and CPU) and the load average; `--verify` adds the AP with the masks verified by the posed
+  model (`cnos segment --pose --verify`, RGB-D poses) and its pose-stage seconds per image.
 - `real`: the LINEMOD example in ../shared/data/real/lm_example (RGB-D, obj 5): the IoU of the top obj-5
   detection against the mask SAM-6D published for that image (the green overlay of reference_ism_result.png).
 
 Rendered scenes, packs and banks are cached in WORK (default `.bench/` in the repository, git-ignored).
 Usage: python benchmarks/accuracy.py [--work DIR] [--tables ablation,scoring,real] [--scenes heldout,cluttered]
        [--proposers gt,classical,rgbd,rgbd+classical] [--images 12] [--views 42] [--sam2 MODEL]
-       [--descriptors efficientnet_lite0,dinov2_vits14]
+       [--descriptors efficientnet_lite0,dinov2_vits14] [--verify]
 `dinov2_vits14` runs with random weights (no download here): it is a control that shows what the trained
 descriptor contributes, not DINOv2's accuracy. `--sam2 MODEL` adds SAM 2 proposals, also with random weights:
 its row checks the plumbing and gives the time, its AP says nothing about SAM 2.
@@ -56,6 +57,9 @@ from cnos_runtime.images import load_rgb  # noqa: E402
 from cnos_runtime.infer_bop import target_images  # noqa: E402
 from cnos_runtime.matching import match  # noqa: E402
 from cnos_runtime.memory import fix_mmap_threshold  # noqa: E402
+from cnos_runtime.pose.config import PoseConfig  # noqa: E402
+from cnos_runtime.pose.models import load_models  # noqa: E402
+from cnos_runtime.pose.stage import PoseStage  # noqa: E402
 from cnos_runtime.preprocess import geometry_boxes, proposal_image  # noqa: E402
 from cnos_runtime.proposals import build_proposer  # noqa: E402
 from cnos_runtime.proposals.filter import filter_proposals  # noqa: E402
@@ -192,8 +196,25 @@ def load_frame(layout, cameras: dict, scene_id: int, im_id: int):
     return load_rgb(layout.image_path(scene_id, im_id)), depth, camera["cam_K"]
 
 
-def scoring_rows(work: Path, scene: str, bank, descriptor, args) -> list[tuple]:
-    """Rows (scene, proposer, scoring, AP, stage medians) for one rendered scene."""
+def segmentation_ap(segmenter, frames, layout, results: Path) -> tuple[float, dict, list]:
+    """AP of the segmenter's results on `frames`, each stage's seconds per image and the CPU seconds."""
+    entries, stages, stage_cpus = [], {"descriptors": [], "matching": [], "pose": []}, []
+    for (scene_id, im_id), (image, depth, K) in frames.items():
+        cpu = time.process_time()
+        detections = segmenter.segment(image, depth=depth, K=K, scene_id=scene_id, image_id=im_id)
+        stage_cpus.append(time.process_time() - cpu)
+        for stage, seconds in stages.items():
+            seconds.append(detections.timings.get(stage, 0.0))
+        entries += detection_entries(detections, scene_id, im_id)
+    if not entries:
+        return 0.0, stages, stage_cpus
+    write_results_atomic(results, entries)
+    return evaluate(results, layout.root, layout.split).stats["AP"], stages, stage_cpus
+
+
+def scoring_rows(work: Path, scene: str, bank, descriptor, args, pose_models=None) -> list[tuple]:
+    """Rows (scene, proposer, scoring, AP, stage medians, AP verified, pose seconds) for one rendered scene;
+    with `pose_models` (--verify) each setting is also run with the masks verified by the posed model."""
     dataset, _ = render(work, scene, args.images, args.samples)
     layout = bop_io.DatasetLayout(dataset, "test")
     images = target_images(bop_io.load_targets(layout.targets_path()))
@@ -212,23 +233,20 @@ def scoring_rows(work: Path, scene: str, bank, descriptor, args) -> list[tuple]:
             cpus.append(time.process_time() - cpu)
         for scoring in SCORINGS:
             segmenter = Segmenter(bank, Replay(proposed), descriptor, SegmenterConfig(scoring=scoring))
-            entries, stages, stage_cpus = [], {"descriptors": [], "matching": []}, []
-            for (scene_id, im_id), (image, depth, K) in frames.items():
-                cpu = time.process_time()
-                detections = segmenter.segment(image, depth=depth, K=K, scene_id=scene_id, image_id=im_id)
-                stage_cpus.append(time.process_time() - cpu)
-                for stage, seconds in stages.items():
-                    seconds.append(detections.timings[stage])
-                entries += detection_entries(detections, scene_id, im_id)
             method = f"bench-{proposer_name.replace('+', 'plus')}{scoring}"
-            ap = 0.0
-            if entries:
-                results = write_results_atomic(work / f"{method}_{dataset.name}-test.json", entries)
-                ap = evaluate(results, layout.root, layout.split).stats["AP"]
+            ap, stages, stage_cpus = segmentation_ap(segmenter, frames, layout,
+                                                     work / f"{method}_{dataset.name}-test.json")
+            verified, pose_seconds = None, None
+            if pose_models is not None:
+                segmenter.pose = PoseStage(bank, descriptor, pose_models, PoseConfig(verify=True))
+                verified, posed, _ = segmentation_ap(segmenter, frames, layout,
+                                                     work / f"{method}verify_{dataset.name}-test.json")
+                pose_seconds = median(posed["pose"])
             rows.append((scene, proposer_name, scoring, ap, median(walls), median(cpus),
                          median(stages["descriptors"]), median(stages["matching"]), median(stage_cpus),
-                         os.getloadavg()[0]))
-            print(f"  {scene} {proposer_name} {scoring}: AP {ap:.3f}", flush=True)
+                         os.getloadavg()[0], verified, pose_seconds))
+            shown = "" if verified is None else f", verified {verified:.3f}"
+            print(f"  {scene} {proposer_name} {scoring}: AP {ap:.3f}{shown}", flush=True)
     return rows
 
 
@@ -243,15 +261,19 @@ def scoring_table(work: Path, args) -> None:
             name = "pack-" + "-".join(f"{obj_id}{model.stem}" for obj_id, model in models) + f"-{args.views}"
             pack = onboarded(work, name, [model for _, model in models], [obj_id for obj_id, _ in models],
                              args.views)
-            packs[models] = build_bank(pack, descriptor, progress=False)
-        rows += scoring_rows(work, scene, packs[models], descriptor, args)
+            packs[models] = build_bank(pack, descriptor, progress=False), pack
+        bank, pack = packs[models]
+        pose_models = load_models(pack, bank.obj_ids) if args.verify else None
+        rows += scoring_rows(work, scene, bank, descriptor, args, pose_models)
     print(f"\nsegmentation AP (COCO 0.50:0.95, bop_toolkit rules), efficientnet_lite0, {args.images} images per "
           f"scene, {args.views}-view templates; median seconds per image (wall / CPU), 1-min load average")
-    print("| scene | proposals | scoring | AP | proposals s (CPU s) | descriptors s | matching s "
+    verify = " AP --verify | pose s |" if args.verify else ""
+    print("| scene | proposals | scoring | AP |" + verify + " proposals s (CPU s) | descriptors s | matching s "
           "| descriptors+matching CPU s | load |")
-    print("|" + " --- |" * 9)
-    for scene, proposer, scoring, ap, wall, cpu, described, matched, stage_cpu, load in rows:
-        print(f"| {scene} | {proposer} | {scoring} | {ap:.3f} | {wall:.2f} ({cpu:.2f}) | {described:.2f} | "
+    print("|" + " --- |" * (11 if args.verify else 9))
+    for scene, proposer, scoring, ap, wall, cpu, described, matched, stage_cpu, load, verified, posed in rows:
+        cells = f" {verified:.3f} | {posed:.2f} |" if args.verify else ""
+        print(f"| {scene} | {proposer} | {scoring} | {ap:.3f} |{cells} {wall:.2f} ({cpu:.2f}) | {described:.2f} | "
               f"{matched:.2f} | {stage_cpu:.2f} | {load:.2f} |")
 
 
@@ -316,6 +338,8 @@ def main() -> int:
     parser.add_argument("--samples", type=int, default=32)
     parser.add_argument("--descriptors", default=",".join(name.split()[0] for name in DESCRIPTORS),
                         help="descriptors of the ablation table")
+    parser.add_argument("--verify", action="store_true",
+                        help="the scoring table also gets the AP with masks verified by the posed model")
     parser.add_argument("--sam2", choices=SAM2_MODEL_TYPES,
                         help="the ablation table also gets SAM 2 proposals (random weights)")
     args = parser.parse_args()

@@ -1,0 +1,221 @@
+"""6D pose accuracy as BOP scores it (AR = mean of AR_VSD, AR_MSSD, AR_MSPD, bop_toolkit's rules, computed by
+`cnos_runtime.pose_eval`, the module behind `cnos eval-pose`), and the seconds per detection of each step.
+
+- `scenes`: the rendered test scenes (`scenes/heldout.toml`, `scenes/cluttered.toml`, cached in WORK as
+  benchmarks/accuracy.py caches them) with `gt`, `rgbd` and `rgbd+classical` proposals scored by `sam6d`; each
+  set of detections is posed four ways: with / without depth x with / without refinement.
+- `lmo`: LM-O dev (../shared/data/real/lmo_dev, real, RGB only: no depth, no masks): `classical` proposals,
+  RGB-only poses with and without the silhouette search; MSSD and MSPD only (VSD needs the depth images).
+
+The rendered datasets have no `models_eval/`: their `models/` are used as the evaluation models (a copy in
+WORK), and their models_info.json has no symmetries, so a pose of a symmetric object (tape roll, hex nut) that
+is right up to its symmetry counts as wrong. Usage:
+  python benchmarks/pose.py [--work DIR] [--tables scenes,lmo] [--scenes heldout,cluttered]
+      [--proposers gt,rgbd,rgbd+classical] [--images 12] [--lmo-images 20] [--lmo-pack PACK]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+import numpy as np  # noqa: E402
+from accuracy import Replay, load_frame, onboarded, render  # noqa: E402
+
+from cnos_runtime import bop_io  # noqa: E402
+from cnos_runtime.bank import build_bank  # noqa: E402
+from cnos_runtime.config import SegmenterConfig  # noqa: E402
+from cnos_runtime.descriptors import build_descriptor  # noqa: E402
+from cnos_runtime.images import load_rgb  # noqa: E402
+from cnos_runtime.infer_bop import target_images  # noqa: E402
+from cnos_runtime.memory import fix_mmap_threshold  # noqa: E402
+from cnos_runtime.pose.config import PoseConfig  # noqa: E402
+from cnos_runtime.pose.models import load_models  # noqa: E402
+from cnos_runtime.pose.stage import PoseStage  # noqa: E402
+from cnos_runtime.pose_results import PoseRow, write_pose_results  # noqa: E402
+from cnos_runtime.preprocess import proposal_image  # noqa: E402
+from cnos_runtime.proposals import build_proposer  # noqa: E402
+from cnos_runtime.segmenter import Segmenter  # noqa: E402
+
+LMO = REPO.parent / "shared" / "data" / "real" / "lmo_dev"
+LMO_IDS = (1, 5, 6, 8, 9, 10, 11, 12)
+PROPOSERS = ("gt", "rgbd", "rgbd+classical")
+MODES = (("depth", True), ("depth", False), ("rgb", True), ("rgb", False))  # (input, refine)
+
+
+def evaluation_copy(dataset: Path, work: Path) -> Path:
+    """A view of a rendered dataset with models_eval/ (its models/), made in WORK by symlinks."""
+    copy = work / f"{dataset.name}-eval"
+    if not copy.exists():
+        copy.mkdir()
+        for entry in dataset.iterdir():
+            (copy / entry.name).symlink_to(entry.resolve())
+        (copy / "models_eval").symlink_to((dataset / "models").resolve())
+    return copy
+
+
+def pose_ar(csv: Path, dataset: Path) -> dict:
+    """{AR, AR_VSD, AR_MSSD, AR_MSPD} from cnos_runtime.pose_eval (None where not computed)."""
+    from cnos_runtime.pose_eval import evaluate_poses
+
+    report = evaluate_poses(csv, dataset, "test", progress=False)
+    recalls = report.average
+    parts = [recalls[name] for name in ("vsd", "mssd", "mspd") if recalls.get(name) is not None]
+    return {"AR": float(np.mean(parts)), "AR_VSD": recalls.get("vsd"), "AR_MSSD": recalls.get("mssd"),
+            "AR_MSPD": recalls.get("mspd")}
+
+
+def pose_rows(stage: PoseStage, detected: list, frames: dict, use_depth: bool) -> tuple[list[PoseRow], dict]:
+    """Pose every image's detections; rows for the CSV and the seconds per detection of each step."""
+    rows, steps = [], {"coarse": [], "refine": [], "image_cpu": []}
+    for (scene_id, im_id), detections in detected:
+        image, depth, K = frames[scene_id, im_id]
+        cpu = time.process_time()
+        stage(image, detections, depth if use_depth else None, K)
+        steps["image_cpu"].append(time.process_time() - cpu)
+        seconds = detections.seconds + detections.timings["pose"]
+        for index, estimate in enumerate(detections.poses):
+            steps["coarse"].append(estimate.seconds - estimate.refine_seconds)
+            steps["refine"].append(estimate.refine_seconds)
+            rows.append(PoseRow(scene_id, im_id, int(detections.obj_ids[index]),
+                                float(detections.scores[index]) * estimate.score, estimate.R, estimate.t, seconds))
+    return rows, steps
+
+
+def detect(segmenter: Segmenter, frames: dict, use_depth: bool) -> list:
+    return [((scene_id, im_id), segmenter.detect(image, depth if use_depth else None, K if use_depth else None,
+                                                  scene_id=scene_id, image_id=im_id))
+            for (scene_id, im_id), (image, depth, K) in frames.items()]
+
+
+def mean(values) -> float:
+    return float(np.mean(values)) if len(values) else float("nan")
+
+
+def print_table(title: str, rows: list[tuple]) -> None:
+    print(f"\n{title}")
+    print("| data | proposals | input | refine | AR | AR_VSD | AR_MSSD | AR_MSPD | detections | coarse s/det "
+          "| refine s/det | pose CPU s/image | load |")
+    print("|" + " --- |" * 13)
+    figure = lambda value: "-" if value is None else f"{value:.3f}"  # noqa: E731
+    for data, proposer, mode, refine, ar, count, steps, load in rows:
+        print(f"| {data} | {proposer} | {mode} | {'yes' if refine else 'no'} | {figure(ar['AR'])} | "
+              f"{figure(ar['AR_VSD'])} | {figure(ar['AR_MSSD'])} | {figure(ar['AR_MSPD'])} | {count} | "
+              f"{mean(steps['coarse']):.3f} | {mean(steps['refine']):.3f} | {mean(steps['image_cpu']):.2f} | "
+              f"{load:.2f} |", flush=True)
+
+
+def scenes_table(work: Path, args) -> None:
+    descriptor = build_descriptor("efficientnet_lite0")
+    rows = []
+    for scene in args.scenes:
+        dataset, spec = render(work, scene, args.images, args.samples)
+        models = [(obj.obj_id, obj.model.resolve()) for obj in spec.objects]
+        name = "pack-" + "-".join(f"{obj_id}{model.stem}" for obj_id, model in models) + f"-{args.views}"
+        pack = onboarded(work, name, [model for _, model in models], [obj_id for obj_id, _ in models], args.views)
+        bank = build_bank(pack, descriptor, progress=False)
+        pose_models = load_models(pack, bank.obj_ids)
+        layout = bop_io.DatasetLayout(dataset, "test")
+        images = target_images(bop_io.load_targets(layout.targets_path()))
+        cameras = {scene_id: bop_io.load_scene_camera(layout.scene_camera_path(scene_id))
+                   for scene_id in {scene_id for scene_id, _ in images}}
+        frames = {key: load_frame(layout, cameras, *key) for key in images}
+        evaluated = evaluation_copy(dataset, work)
+        for proposer_name in args.proposers:
+            proposer = build_proposer(proposer_name, config=layout if proposer_name == "gt" else None)
+            proposed = {(scene_id, im_id): proposer(proposal_image(image, bank.preprocess_config.geometry),
+                                                    depth=depth, K=K, scene_id=scene_id, image_id=im_id)
+                        for (scene_id, im_id), (image, depth, K) in frames.items()}
+            segmenter = Segmenter(bank, Replay(proposed), descriptor, SegmenterConfig(scoring="sam6d"))
+            for use_depth in (True, False):
+                detected = detect(segmenter, frames, use_depth)
+                for mode, refine in MODES:
+                    if (mode == "depth") != use_depth:
+                        continue
+                    stage = PoseStage(bank, descriptor, pose_models, PoseConfig(refine=refine))
+                    pose, steps = pose_rows(stage, detected, frames, use_depth)
+                    method = f"bench{proposer_name.replace('+', 'plus')}{mode}{'refined' if refine else 'coarse'}"
+                    csv = write_pose_results(work / f"{method}_{dataset.name}-test.csv", pose)
+                    ar = pose_ar(csv, evaluated)
+                    rows.append((scene, proposer_name, mode, refine, ar, len(pose), steps, os.getloadavg()[0]))
+                    print(f"  {scene} {proposer_name} {mode} refine={refine}: AR {ar['AR']:.3f}", flush=True)
+    print_table(f"pose AR on the rendered scenes ({args.images} images each, {args.views}-view templates, "
+                "efficientnet_lite0, sam6d scoring); seconds per detection (wall), pose CPU s per image, "
+                "1-min load average (shared machine)", rows)
+
+
+def lmo_table(work: Path, args) -> None:
+    if not LMO.is_dir():
+        print(f"\nLM-O dev: {LMO} not found, skipped")
+        return
+    descriptor = build_descriptor("efficientnet_lite0")
+    pack = args.lmo_pack or onboarded(work, f"pack-lmo-{args.views}",
+                                      [LMO / "models" / f"obj_{obj_id:06d}.ply" for obj_id in LMO_IDS],
+                                      list(LMO_IDS), args.views)
+    bank = build_bank(pack, descriptor, progress=False)
+    pose_models = load_models(pack, bank.obj_ids)
+    layout = bop_io.DatasetLayout(LMO, "test")
+    images = target_images(bop_io.load_targets(layout.targets_path()))[:args.lmo_images]
+    cameras = bop_io.load_scene_camera(layout.scene_camera_path(images[0][0]))
+    frames = {(scene_id, im_id): (load_rgb(layout.image_path(scene_id, im_id)), None, cameras[im_id]["cam_K"])
+              for scene_id, im_id in images}
+    segmenter = Segmenter(bank, build_proposer("classical"), descriptor, SegmenterConfig(scoring="sam6d"))
+    detected = detect(segmenter, frames, False)
+    targets = work / "lmo_dev-subset"
+    if targets.exists():
+        shutil.rmtree(targets)
+    targets.mkdir()
+    for entry in LMO.iterdir():
+        if entry.name != "test_targets_bop19.json":
+            (targets / entry.name).symlink_to(entry.resolve())
+    kept = set(images)
+    bop_io.save_json_atomic(targets / "test_targets_bop19.json",
+                            [target for target in bop_io.load_targets(layout.targets_path())
+                             if (target["scene_id"], target["im_id"]) in kept])
+    rows = []
+    for refine in (True, False):
+        stage = PoseStage(bank, descriptor, pose_models, PoseConfig(refine=refine))
+        pose, steps = pose_rows(stage, detected, frames, False)
+        csv = write_pose_results(work / f"bench{'refined' if refine else 'coarse'}_lmo-test.csv", pose)
+        ar = pose_ar(csv, targets)
+        rows.append(("LM-O dev", "classical", "rgb", refine, ar, len(pose), steps, os.getloadavg()[0]))
+    print_table(f"LM-O dev, {len(images)} real images, RGB only (AR = mean of AR_MSSD and AR_MSPD: no depth for "
+                "VSD)", rows)
+
+
+TABLES = {"scenes": scenes_table, "lmo": lmo_table}
+
+
+def main() -> int:
+    fix_mmap_threshold()
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--work", type=Path, default=REPO / ".bench")
+    parser.add_argument("--tables", default=",".join(TABLES))
+    parser.add_argument("--scenes", default="heldout,cluttered")
+    parser.add_argument("--proposers", default=",".join(PROPOSERS))
+    parser.add_argument("--images", type=int, default=12)
+    parser.add_argument("--views", type=int, default=42)
+    parser.add_argument("--samples", type=int, default=32)
+    parser.add_argument("--lmo-images", type=int, default=20)
+    parser.add_argument("--lmo-pack", type=Path, help="an LM-O template pack (default: onboarded into WORK)")
+    args = parser.parse_args()
+    args.scenes, args.proposers = args.scenes.split(","), args.proposers.split(",")
+    unknown = sorted(set(args.tables.split(",")) - set(TABLES)) + sorted(set(args.proposers) - set(PROPOSERS))
+    if unknown:
+        parser.error(f"unknown table or proposer: {', '.join(unknown)}")
+    args.work.mkdir(parents=True, exist_ok=True)
+    for table in args.tables.split(","):
+        TABLES[table](args.work, args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
