@@ -59,22 +59,20 @@ def observed_centre(points: np.ndarray) -> np.ndarray:
     return np.median(points, axis=0)
 
 
-def place_on_depth(model: ObjectModel, R: np.ndarray, t: np.ndarray, K: np.ndarray,
-                   centre: np.ndarray) -> np.ndarray:
-    """The translation that puts the middle of the model's camera-facing surface (posed by R, t) at `centre`."""
-    camera = torch.from_numpy((model.points @ R.T + t)[None].astype(np.float32))
-    visible = visible_side_centres(camera, torch.from_numpy(K))[0].double().numpy()
-    return t + (centre - visible)
+def place_on_depth(model: ObjectModel, poses: list, K: np.ndarray, centre: np.ndarray, points: int = 512) -> list:
+    """Each pose (R, t) with the translation that puts the middle of the model's camera-facing surface at
+    `centre` (`points` of the model's surface points, evenly chosen, find that middle; all poses at once)."""
+    chosen = model.points[np.linspace(0, len(model.points) - 1, points).astype(int)]
+    camera = np.stack([chosen @ R.T + t for R, t in poses]).astype(np.float32)
+    visible = visible_side_centres(torch.from_numpy(camera), torch.from_numpy(K)).double().numpy()
+    return [(R, t + (centre - middle)) for (R, t), middle in zip(poses, visible, strict=True)]
 
 
-def hypotheses(model: ObjectModel, views, K: np.ndarray, box, points: np.ndarray | None = None):
+def hypotheses(model: ObjectModel, views, K: np.ndarray, box, points: np.ndarray | None = None) -> list:
     """Coarse (R, t) for each template view in `views` for a detection with xyxy `box`; with the mask's
     back-projected points [N, 3] (RGB-D), each translation is placed on the observed depth."""
     size, centre = box_size_and_centre(box)
-    poses = []
-    for view in views:
-        R, t = template_pose(model, int(view), K, size, centre)
-        if points is not None and len(points):
-            t = place_on_depth(model, R, t, K, observed_centre(points))
-        poses.append((R, t))
+    poses = [template_pose(model, int(view), K, size, centre) for view in views]
+    if points is not None and len(points) and poses:
+        poses = place_on_depth(model, poses, K, observed_centre(points))
     return poses

@@ -37,7 +37,7 @@ class Verification:
 
 
 def observed_points(depth: np.ndarray, mask_window: np.ndarray, K: np.ndarray, window: Window,
-                    limit: int = 1500) -> np.ndarray:
+                    limit: int = 600) -> np.ndarray:
     """The back-projected points [N, 3] (mm) of the window's mask pixels with depth, at most `limit` (evenly
     spaced), without those farther than the middle of the rest than the object can reach."""
     xs, ys = np.meshgrid(window.xs, window.ys)
@@ -58,7 +58,7 @@ def trim_outliers(points: np.ndarray, diameter: float) -> np.ndarray:
     return points[np.linalg.norm(points - np.median(points, axis=0), axis=1) <= diameter]
 
 
-def icp(model: ObjectModel, R: np.ndarray, t: np.ndarray, points: np.ndarray, iterations: int = 30,
+def icp(model: ObjectModel, R: np.ndarray, t: np.ndarray, points: np.ndarray, iterations: int = 20,
         distances: tuple[float, ...] = (0.1, 0.03)) -> tuple[np.ndarray, np.ndarray]:
     """(R, t) after point-to-plane ICP of `points` (camera frame) onto the model's surface points, in stages of
     decreasing correspondence distance (fractions of the diameter); the input pose when too few points match."""

@@ -81,8 +81,8 @@ class MeshRenderer:
         import open3d as o3d
 
         xs, ys = np.meshgrid(window.xs, window.ys)
-        pixels = np.stack([xs, ys, np.ones_like(xs)], axis=-1).reshape(-1, 3).astype(np.float64)
-        directions = pixels @ np.linalg.inv(K).T  # camera frame, z = 1
+        directions = np.stack([(xs.ravel() - K[0, 2]) / K[0, 0], (ys.ravel() - K[1, 2]) / K[1, 1],
+                               np.ones(xs.size)], axis=1)  # camera frame, z = 1 (pinhole K, no skew)
         R = np.asarray(R, dtype=np.float64)
         origin = -R.T @ np.asarray(t, dtype=np.float64).reshape(3)
         rays = np.concatenate([np.broadcast_to(origin, directions.shape), directions @ R], axis=1)

@@ -74,10 +74,10 @@ def test_segment_pose_rgb_only(rgbd, bank_file, truth):
 
 
 def test_pose_needs_the_camera_and_verify_needs_pose(rgbd, bank_file, capsys):
-    assert segment(rgbd, bank_file) == 2
+    assert segment(rgbd, bank_file) == 1
     assert "--pose needs the camera intrinsics" in capsys.readouterr().err
     assert main(["segment", str(rgbd / "image.png"), "--bank", str(bank_file), "--proposals", "classical",
-                 "--out", str(rgbd / "out" / "results.json"), "--verify"]) == 2
+                 "--out", str(rgbd / "out" / "results.json"), "--verify"]) == 1
     assert "--verify needs --pose" in capsys.readouterr().err
     assert not (rgbd / "out").exists()
 
@@ -92,8 +92,42 @@ def test_missing_or_bad_pack_model_is_one_line_error(rgbd, damage, message, caps
         (pack / "models" / "obj_000001.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\nend_header\n")
     else:
         (pack / "pack.json").unlink()
-    assert segment(rgbd, bank, "--camera", str(rgbd / "camera.json")) == 2
+    assert segment(rgbd, bank, "--camera", str(rgbd / "camera.json")) == 1
     error = capsys.readouterr().err.strip()
     assert message in error and len(error.splitlines()) == 1
     assert ("obj_000001.ply" if damage == "model" else str(pack)) in error
     assert not (rgbd / "out").exists()
+
+
+def test_verify_splits_a_merged_detection_and_grows_a_partial_one(bank_file, truth):
+    """The Python API: a Segmenter's Detections through PoseStage(verify=True)."""
+    import torch
+
+    from cnos_runtime.bank import load_bank
+    from cnos_runtime.descriptors import build_descriptor
+    from cnos_runtime.pose.config import PoseConfig
+    from cnos_runtime.pose.stage import PoseStage
+    from cnos_runtime.segmenter import Detections
+
+    model = synthetic_model(views=4)
+    R, t = truth
+    other = t + np.array([0.3 * t[2], 0.0, 0.0])
+    depth0, mask0 = scene(model, R, t)
+    depth1, mask1 = scene(model, R, other)
+    depth = np.where(mask0 & (~mask1 | (depth0 < depth1)), depth0, np.where(mask1, depth1, WALL)).astype(np.float32)
+    image = shaded(np.where(depth < WALL, depth, 0))
+    partial = mask0.copy()
+    partial[:, :int(np.median(np.nonzero(mask0)[1]))] = False
+    masks = torch.from_numpy(np.stack([mask0 | mask1, partial]))
+    detections = Detections(masks, torch.tensor([[0.0, 0, 1, 1]] * 2), torch.tensor([1, 1]), torch.tensor([0.9, 0.8]))
+    bank = load_bank(bank_file)
+    stage = PoseStage.for_bank(bank, build_descriptor("efficientnet_lite0"), PoseConfig(verify=True))
+    verified = stage(image, detections, depth, K)
+    assert len(verified) == 3 and len(verified.poses) == 3 and verified.timings["pose"] > 0
+    found = sorted(float(pose.t[0]) for pose in verified.poses)
+    np.testing.assert_allclose(found, sorted([t[0], t[0], other[0]]), atol=5.0)
+    for index in range(3):  # every mask is now one instance's visible silhouette
+        mask = verified.regions.full(index).numpy()
+        truth_mask = mask0 if abs(verified.poses[index].t[0] - t[0]) < 5 else mask1 & ~(mask0 & (depth0 < depth1))
+        assert (mask & truth_mask).sum() / (mask | truth_mask).sum() > 0.85
+    assert torch.all(verified.scores[:-1] >= verified.scores[1:])
