@@ -67,7 +67,7 @@ def pose_ar(csv: Path, dataset: Path) -> dict:
     from cnos_runtime.pose_eval import evaluate_poses
 
     report = evaluate_poses(csv, dataset, "test", progress=False)
-    recalls = report.average
+    recalls = report.average_recall
     parts = [recalls[name] for name in ("vsd", "mssd", "mspd") if recalls.get(name) is not None]
     return {"AR": float(np.mean(parts)), "AR_VSD": recalls.get("vsd"), "AR_MSSD": recalls.get("mssd"),
             "AR_MSPD": recalls.get("mspd")}

@@ -39,12 +39,12 @@ class PoseConfig:
 
 @dataclass(frozen=True)
 class MaskRules:
-    """How `PoseConfig.verify` uses a pose (see `pose.masks`): accept_score / accept_agreement: the
-    verification score and depth agreement from which the silhouette replaces the mask; split_share /
+    """How `PoseConfig.verify` uses a pose (see `pose.masks`): accept_fit / accept_agreement: the fit of
+    silhouette and mask and the depth agreement from which the silhouette replaces the mask; split_share /
     split_pixels: the part of the mask the silhouette leaves that is posed again as another instance;
     max_splits: how often; floor: score x (floor + (1 - floor) x pose score)."""
 
-    accept_score: float = 0.5
+    accept_fit: float = 0.7
     accept_agreement: float = 0.6
     split_share: float = 0.3
     split_pixels: int = 64

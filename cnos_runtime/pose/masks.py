@@ -2,8 +2,10 @@
 
 For each posed detection (rules in `config.MaskRules`), its visible silhouette (the rendered model where it is
 not behind the observed depth) is compared with its mask:
-- a pose that explains the mask (its verification score >= `accept_score`, and with depth its agreement >=
-  `accept_agreement`) replaces the mask by the silhouette: a partial proposal grows to the whole visible object;
+- a pose that fits the mask (the mean of the share of the mask its silhouette covers and of the silhouette's
+  share on the mask >= `accept_fit`: a partial mask, whose silhouette goes beyond it, and a merged one, of which
+  it covers one instance, both fit) and, with depth, agrees with it (>= `accept_agreement`) replaces the mask by
+  the silhouette: a partial proposal grows to the whole visible object;
 - what the silhouette leaves of the mask, when it is large (>= `split_share` of the mask), is posed again as
   another instance of the same object (a proposal holding two instances is split), up to `max_splits` times;
 - every detection's score is weighted by its pose's: score x (floor + (1 - floor) x pose score), so a pose that
@@ -24,7 +26,7 @@ from .estimate import PoseEstimate
 
 def accepted(estimate: PoseEstimate, rules: MaskRules) -> bool:
     check = estimate.verification
-    return check.score >= rules.accept_score and check.agreement >= rules.accept_agreement
+    return (check.coverage + check.precision) / 2 >= rules.accept_fit and check.agreement >= rules.accept_agreement
 
 
 def silhouette_region(estimate: PoseEstimate) -> tuple[torch.Tensor, list[int]] | None:

@@ -24,13 +24,14 @@ from .render import Window
 
 @dataclass(frozen=True)
 class Verification:
-    """A posed model checked against a detection: score in [0, 1], the silhouette's IoU with the mask and the
-    share of the mask it covers, the share of visible rendered pixels whose depth agrees (1 without depth),
-    and the visible silhouette over the window."""
+    """A posed model checked against a detection: score in [0, 1], the silhouette's IoU with the mask, the
+    share of the mask it covers and its own share on the mask, the share of visible rendered pixels whose
+    depth agrees (1 without depth), and the visible silhouette over the window."""
 
     score: float
     iou: float
     coverage: float
+    precision: float
     agreement: float
     silhouette: np.ndarray  # bool [rows, cols] of the window
     window: Window
@@ -100,9 +101,9 @@ def verify(model: ObjectModel, R: np.ndarray, t: np.ndarray, K: np.ndarray, wind
         agreement = float(agrees.sum() / max(1, measured.sum())) if measured.any() else 0.0
     union, overlap = int((silhouette | mask_window).sum()), int((silhouette & mask_window).sum())
     iou = overlap / union if union else 0.0
-    coverage = overlap / max(1, int(mask_window.sum()))
+    coverage, precision = overlap / max(1, int(mask_window.sum())), overlap / max(1, int(silhouette.sum()))
     score = iou if depth_window is None else coverage * agreement
-    return Verification(score, iou, coverage, agreement, silhouette, window)
+    return Verification(score, iou, coverage, precision, agreement, silhouette, window)
 
 
 def rotation_from_vector(vector: np.ndarray) -> np.ndarray:

@@ -111,7 +111,7 @@ def test_verify_splits_a_merged_detection_and_grows_a_partial_one(bank_file, tru
 
     model = synthetic_model(views=4)
     R, t = truth
-    other = t + np.array([0.3 * t[2], 0.0, 0.0])
+    other = t - np.array([0.28 * t[2], 0.0, 0.0])
     depth0, mask0 = scene(model, R, t)
     depth1, mask1 = scene(model, R, other)
     depth = np.where(mask0 & (~mask1 | (depth0 < depth1)), depth0, np.where(mask1, depth1, WALL)).astype(np.float32)
