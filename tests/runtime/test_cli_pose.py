@@ -46,17 +46,18 @@ def segment(folder, bank_file, *extra):
                  "--threshold", "0.0", "--out", str(folder / "out" / "results.json"), "--pose", *extra])
 
 
-def best_pose(folder):
+def whole_object(folder):
+    """The pose of the detection of the whole object (the proposer also cuts out parts of it): the largest."""
     entries = json.loads((folder / "out" / "results.json").read_text())
     assert entries and all(len(entry["R"]) == 9 and len(entry["t"]) == 3 for entry in entries)
-    best = max(entries, key=lambda entry: entry["score"] * entry["pose_score"])
-    return np.reshape(best["R"], (3, 3)), np.asarray(best["t"]), best
+    whole = max(entries, key=lambda entry: entry["bbox"][2] * entry["bbox"][3])
+    return np.reshape(whole["R"], (3, 3)), np.asarray(whole["t"]), whole
 
 
 def test_segment_pose_with_depth(rgbd, bank_file, truth):
     assert segment(rgbd, bank_file, "--depth", str(rgbd / "depth.png"), "--camera", str(rgbd / "camera.json"),
                    "--vis", str(rgbd / "vis")) == 0
-    R, t, best = best_pose(rgbd)
+    R, t, best = whole_object(rgbd)
     assert np.linalg.norm(t - truth[1]) < 10.0
     assert rotation_angle(R, truth[0]) < 10.0
     assert best["pose_score"] > 0.7 and best["pose_time"] > 0
@@ -65,10 +66,7 @@ def test_segment_pose_with_depth(rgbd, bank_file, truth):
 
 def test_segment_pose_rgb_only(rgbd, bank_file, truth):
     assert segment(rgbd, bank_file, "--camera", str(rgbd / "camera.json")) == 0
-    entries = json.loads((rgbd / "out" / "results.json").read_text())
-    # the detection of the whole object (the proposer also cuts out parts of it): the largest mask
-    whole = max(entries, key=lambda entry: entry["bbox"][2] * entry["bbox"][3])
-    t = np.asarray(whole["t"])
+    _, t, _ = whole_object(rgbd)
     assert abs(t[2] - truth[1][2]) < 0.15 * truth[1][2]
     assert np.linalg.norm(t[:2] / t[2] - truth[1][:2] / truth[1][2]) < 0.03  # the direction of the object
 
