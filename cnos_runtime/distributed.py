@@ -4,13 +4,17 @@ The driver hands out image jobs, receives each image's result (its BOP entries a
 overlay PNG) as it is done, passes it on (infer-bop checkpoints and stages it, as for a serial run) and feeds
 the one progress bar. Actors write no files. An actor whose process dies is restarted by Ray and its
 unfinished calls are retried there; results are keyed by image, so a retried image replaces its own
-checkpoint and is never counted twice. Ray is imported lazily: without the `distributed` extra only `--ray`
-fails, with a one-line error.
+checkpoint and is never counted twice; at the end the driver asks each actor whether Ray restarted it and
+says so in one line. Ray's own messages to the driver (the raylet's notes on dead workers and retried tasks)
+are not printed: the program's output is its own lines and its bar. Ray is imported lazily: without the
+`distributed` extra only `--ray` fails, with a one-line error.
 """
 
 from __future__ import annotations
 
+import os
 import socket
+import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
@@ -27,12 +31,18 @@ ADDRESS_TIMEOUT = 5.0
 """Seconds a HOST:PORT address has to accept a connection."""
 ACTOR_RESTARTS = 3
 """How often a dead actor is restarted (and its images retried) before the run fails."""
+QUIET_DRIVER = {"RAY_DEDUP_LOGS": "1", "RAY_DEDUP_LOGS_SKIP_REGEX": "."}
+"""Environment that makes Ray's log deduplicator drop every line the raylet sends the driver (Ray reads it when
+it is imported; a variable already set is kept)."""
 MakeJobs = Callable[..., list[ImageJob]]
 """make_jobs(segmenter, images=[(scene_id, im_id), ...]) -> the images' ImageJobs (with depth if it uses it)."""
 
 
 def import_ray():
-    """The ray module, or CnosError saying which extra to install."""
+    """The ray module, or CnosError saying which extra to install; imported first here, it prints none of the
+    raylet's messages (QUIET_DRIVER)."""
+    for name, value in QUIET_DRIVER.items():
+        os.environ.setdefault(name, value)
     try:
         import ray
         import ray.util  # ActorPool
@@ -112,6 +122,19 @@ class SegmenterWorker:
         (job,) = self.make_jobs(self.segmenter, images=[image])
         return segment_job(self.segmenter, job, self.pass_image_ids, self.overlay)
 
+    def restarted(self) -> bool:
+        """Whether Ray has restarted this actor (its process died)."""
+        import ray
+
+        return bool(ray.get_runtime_context().was_current_actor_reconstructed)
+
+
+def restart_line(restarted: int) -> str:
+    """The line that says `restarted` (>= 1) actors died and were restarted by Ray."""
+    if restarted == 1:
+        return "cnos infer-bop: a Ray worker died; Ray restarted it and retried its unfinished images"
+    return f"cnos infer-bop: {restarted} Ray workers died; Ray restarted them and retried their unfinished images"
+
 
 def segment_images_ray(make_segmenter: Callable[[], object], make_jobs: MakeJobs, images: list[tuple[int, int]],
                        on_result: Callable[[ImageResult], None], address: str = LOCAL, workers: int | None = None,
@@ -144,6 +167,9 @@ def segment_images_ray(make_segmenter: Callable[[], object], make_jobs: MakeJobs
                 on_result(result)
                 bar.update(1)
                 _, in_flight[:] = ray.wait(in_flight, num_returns=len(in_flight), timeout=0, fetch_local=False)
+            restarted = sum(ray.get([actor.restarted.remote() for actor in actors]))
+            if restarted:
+                tqdm.write(restart_line(restarted), file=sys.stderr)
         except ray.exceptions.RayTaskError as error:
             raise error.cause from None
         except ray.exceptions.RayActorError as error:
