@@ -10,6 +10,7 @@ from pose_synthetic import K, look_at, rotation_angle, scene, shaded, synthetic_
 
 from cnos_runtime.cli import main
 from cnos_runtime.pose.refine import rotation_from_vector
+from cnos_runtime.pose_results import read_pose_results
 
 DEPTH_SCALE = 0.1
 WALL = 650.0  # mm
@@ -129,3 +130,26 @@ def test_verify_splits_a_merged_detection_and_grows_a_partial_one(bank_file, tru
         truth_mask = mask0 if abs(verified.poses[index].t[0] - t[0]) < 5 else mask1 & ~(mask0 & (depth0 < depth1))
         assert (mask & truth_mask).sum() / (mask | truth_mask).sum() > 0.85
     assert torch.all(verified.scores[:-1] >= verified.scores[1:])
+
+
+def test_infer_bop_pose_writes_bop_pose_csv(rgbd, bank_file, truth, tmp_path):
+    from cnos_runtime.bop_io import save_json_atomic
+
+    dataset = tmp_path / "synth"
+    folder = dataset / "test" / "000000"
+    for kind in ("rgb", "depth"):
+        (folder / kind).mkdir(parents=True)
+    (folder / "rgb" / "000000.png").write_bytes((rgbd / "image.png").read_bytes())
+    (folder / "depth" / "000000.png").write_bytes((rgbd / "depth.png").read_bytes())
+    save_json_atomic(folder / "scene_camera.json", {"0": {"cam_K": K.ravel(), "depth_scale": DEPTH_SCALE}})
+    save_json_atomic(dataset / "test_targets_bop19.json", [{"scene_id": 0, "im_id": 0, "obj_id": 1, "inst_count": 1}])
+    out = tmp_path / "out"
+    assert main(["infer-bop", str(dataset), "--proposals", "classical", "--method", "posed", "--bank",
+                 str(bank_file), "--out", str(out), "--threshold", "0.0", "--pose"]) == 0
+    entries = json.loads((out / "posed_synth-test.json").read_text())
+    rows = read_pose_results(out / "posed_synth-test.csv")
+    assert len(rows) == len(entries) > 0
+    whole = max(range(len(entries)), key=lambda i: entries[i]["bbox"][2] * entries[i]["bbox"][3])
+    assert np.linalg.norm(rows[whole].t - truth[1]) < 10.0
+    assert rows[whole].time >= entries[whole]["time"] > 0
+    assert not list(out.glob(".*"))  # no temporary left behind
