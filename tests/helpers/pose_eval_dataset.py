@@ -15,7 +15,7 @@ project renderer, so that bop_toolkit and `cnos eval-pose` score the same files:
 `estimates()` gives, for every GT instance, estimates at known errors: exact, translated by 1-60 mm, rotated by
 1-40 degrees, turned about a symmetry axis (correct under MSSD/MSPD), far away, plus low-scored extras
 beyond inst_count, equal scores, an object absent from its image and an image that is no target.
-`python pose_eval_dataset.py OUT` writes the dataset to OUT/posetest and the results to
+`PYTHONPATH=tests python -m helpers.pose_eval_dataset OUT` writes the dataset to OUT/posetest and the results to
 OUT/results/cnos_posetest-test.csv; benchmarks/pose_conformance.py scores them with bop_toolkit (how the golden
 values of test_pose_conformance.py were made). `write_gt_results` writes any dataset's GT poses as results.
 """
@@ -29,11 +29,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from raster import rasterise_depth  # noqa: E402
-
-from cnos_runtime import bop_io  # noqa: E402
-from cnos_runtime.pose_results import PoseRow, write_pose_results  # noqa: E402
+from cnos_runtime import bop_io
+from cnos_runtime.pose_results import PoseRow, write_pose_results
+from helpers.raster import rasterise_depth
 
 W, H = 256, 192
 K = np.array([[300.0, 0.0, 128.3], [0.0, 300.0, 95.7], [0.0, 0.0, 1.0]])
