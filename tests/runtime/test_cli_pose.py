@@ -5,8 +5,8 @@ import json
 
 import numpy as np
 import pytest
+from helpers.pose_synthetic import K, look_at, rotation_angle, scene, shaded, synthetic_model, write_pose_pack
 from PIL import Image
-from pose_synthetic import K, look_at, rotation_angle, scene, shaded, synthetic_model, write_pose_pack
 
 from cnos_runtime.cli import main
 from cnos_runtime.pose.refine import rotation_from_vector

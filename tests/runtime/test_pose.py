@@ -3,7 +3,7 @@ a known pose from its rendered depth and mask; verification fixes partial and me
 
 import numpy as np
 import pytest
-from pose_synthetic import SHAPE, K, rotation_angle, scene, synthetic_model
+from helpers.pose_synthetic import SHAPE, K, rotation_angle, scene, synthetic_model
 
 from cnos_runtime.errors import CnosError
 from cnos_runtime.pose.coarse import ray, rotation_between, template_pose
