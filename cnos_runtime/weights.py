@@ -77,6 +77,13 @@ CHECKPOINTS = {
 PINNED_PICKLES = {CHECKPOINTS[name].sha256: CHECKPOINTS[name].filename for name in ("fastsam_x", "fastsam_s")}
 
 
+# Weights that ship inside the package (nothing to download): file name -> sha256, checked on every load.
+# cnos_runtime/proposals/weights/ holds them, with a JSON of how each was made beside it.
+SHIPPED = {
+    "proposer_lite0.safetensors": "8d51f10e4c806d0a953ea9ea0587320028cc3573b66ca40158f44b85572182aa",
+}
+
+
 def cache_dir() -> Path:
     """Where checkpoints are cached: $CNOS_HOME, else the user cache folder."""
     if os.environ.get("CNOS_HOME"):
