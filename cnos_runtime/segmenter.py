@@ -37,6 +37,7 @@ class Detections:
     scores: torch.Tensor
     timings: dict[str, float] = field(default_factory=dict)
     formulas: list[str] | None = None
+    poses: list | None = None  # after the pose stage: one pose.estimate.PoseEstimate per detection
 
     def __len__(self) -> int:
         return len(self.regions)
@@ -56,10 +57,11 @@ class Segmenter:
     """
 
     def __init__(self, bank, proposer: Proposer, descriptor, config: SegmenterConfig = SegmenterConfig(),
-                 needs_depth: bool = False):
+                 needs_depth: bool = False, pose=None):
         bank.check_descriptor(descriptor)
         self.bank, self.proposer, self.descriptor, self.config = bank, proposer, descriptor, config
         self.needs_depth = needs_depth
+        self.pose = pose  # a pose.stage.PoseStage, or None
         self.obj_ids = torch.as_tensor(bank.obj_ids, dtype=torch.int64)
         self.preprocess = bank.preprocess_config
         self.scorer = build_scorer(config.scoring, bank, descriptor, config)
@@ -71,6 +73,15 @@ class Segmenter:
 
     def segment(self, image: np.ndarray, depth: np.ndarray | None = None, K: np.ndarray | None = None,
                 **context: Any) -> Detections:
+        """Detections of the bank's objects (see `detect`); with a pose stage (`pose`), each with its 6D pose
+        (`Detections.poses`), from depth and K or, without depth, from K alone."""
+        if self.pose is None:
+            return self.detect(image, depth, K, **context)
+        detections = self.detect(image, depth, None if depth is None else K, **context)
+        return self.pose(image, detections, None if depth is None else np.asarray(depth, np.float32), K)
+
+    def detect(self, image: np.ndarray, depth: np.ndarray | None = None, K: np.ndarray | None = None,
+               **context: Any) -> Detections:
         """Detections of the bank's objects in an RGB uint8 HxWx3 image (empty when nothing is proposed).
 
         depth: float32 HxW in mm (0 = missing) aligned with the image; K: its 3x3 intrinsics. Bad depth or K

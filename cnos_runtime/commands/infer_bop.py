@@ -7,6 +7,8 @@ Each image's results (and overlay, with --vis) are checkpointed as it finishes (
 end the overlays are published into --vis together and the results merged into the results file. `--ray`
 spreads the images over a pool of Ray actors, on this machine or on a cluster; they send the results and
 overlays back to this process, which checkpoints and publishes them as a serial run does.
+`--pose` also writes BOP's pose results METHOD_DATASET-SPLIT.csv beside the segmentation results (from depth
+where the dataset has it, else RGB only with scene_camera.json's K).
 """
 
 from __future__ import annotations
@@ -17,10 +19,18 @@ import functools
 import sys
 from pathlib import Path
 
+from ..atomic import check_writable
 from ..bop_io import TARGETS_FILE
 from ..errors import CnosError
 from ..proposals import PROPOSERS
-from .common import add_segmenter_arguments, check_outputs, overlay_from_args, segmenter_recipe
+from .common import (
+    add_segmenter_arguments,
+    check_outputs,
+    check_pose_arguments,
+    overlay_from_args,
+    segmenter_recipe,
+    with_pose,
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -52,7 +62,7 @@ def dataset_segmenter(args: argparse.Namespace, layout):
     from ..bank import load_bank
 
     bank = load_bank(args.bank, expected_descriptor=args.descriptor)
-    return dataset_recipe(args, layout).build(bank)
+    return with_pose(args, dataset_recipe(args, layout).build(bank), bank)
 
 
 def dataset_recipe(args: argparse.Namespace, layout):
@@ -61,10 +71,13 @@ def dataset_recipe(args: argparse.Namespace, layout):
 
 
 def segmenter_jobs(segmenter, layout, images: list[tuple[int, int]]) -> list:
-    """The images' ImageJobs, with depth and K when the segmenter uses them."""
+    """The images' ImageJobs, with depth and K when the segmenter uses them; with a pose stage, depth where the
+    dataset has it and K everywhere."""
     from ..infer_bop import dataset_jobs
 
-    return dataset_jobs(layout, images, depth=segmenter.uses_depth, require_depth=segmenter.needs_depth)
+    pose = getattr(segmenter, "pose", None) is not None
+    return dataset_jobs(layout, images, depth=segmenter.uses_depth or pose, require_depth=segmenter.needs_depth,
+                        camera=pose)
 
 
 def checkpoint_settings(args: argparse.Namespace) -> dict:
@@ -82,7 +95,7 @@ def checkpoint_settings(args: argparse.Namespace) -> dict:
     built = flattened(dataset_recipe(args, layout).settings())
     settings = {"dataset": str(Path(args.dataset).resolve()), "split": args.split, "targets": args.targets,
                 "bank": str(bank), "bank_size": stat.st_size, "bank_mtime_ns": stat.st_mtime_ns,
-                "descriptor": args.descriptor, "sensor": args.sensor, **built,
+                "descriptor": args.descriptor, "sensor": args.sensor, "pose": args.pose, "verify": args.verify, **built,
                 "overlays": None if args.vis is None else dataclasses.asdict(overlay_from_args(args))}
     return json.loads(json.dumps(settings))  # as read back from settings.json (tuples are lists there)
 
@@ -142,13 +155,18 @@ def run(args: argparse.Namespace) -> int:
     from ..checkpoints import Checkpoints
     from ..images import check_images
     from ..infer_bop import dataset_jobs, results_path, target_images
+    from ..pose.outputs import pose_rows
+    from ..pose_results import write_pose_results
 
     check_ray_arguments(args)
+    check_pose_arguments(args)
     if args.redo_corrupt and not args.resume:
         raise CnosError("--redo-corrupt is for --resume")
     layout = DatasetLayout(args.dataset, args.split, args.sensor)
     out = results_path(args.out, args.method, layout)
     check_outputs(out, args.vis)
+    if args.pose:
+        check_writable(out.with_suffix(".csv"))
     images = target_images(load_targets(layout.targets_path(args.targets)))
     check_images([job.path for job in dataset_jobs(layout, images)])
     check_dataset_depth(args, layout, images)
@@ -176,6 +194,10 @@ def run(args: argparse.Namespace) -> int:
     if args.vis is not None:
         checkpoints.overlays.publish(args.vis)
     write_batch_results(result, out)
+    if args.pose:
+        rows = pose_rows(result.entries)
+        write_pose_results(out.with_suffix(".csv"), rows)
+        print(f"{out.with_suffix('.csv')}: {len(rows)} poses")
     checkpoints.remove()
     print(f"{out}: {len(result.entries)} detections in {len(images)} target images")
     return 0
