@@ -48,6 +48,12 @@ def add_segmenter_arguments(parser: argparse.ArgumentParser) -> None:
                             "of the image's score range; the results keep all)")
     drawn.add_argument("--vis-top", type=int, help="overlays draw the best N detections per object instead")
     parser.add_argument("--verbose", action="store_true", help="print per-image stage timings (and traces on errors)")
+    parser.add_argument("--pose", action="store_true",
+                        help="also estimate each detection's 6D pose (R, t) from its templates, refined on depth "
+                             "(ICP) or, without depth, on its silhouette; needs K and the bank's template pack")
+    parser.add_argument("--verify", action="store_true",
+                        help="with --pose: the posed model fixes the masks (grows partial ones, splits merged "
+                             "ones) and weights the scores")
 
 
 def segmenter_recipe(args: argparse.Namespace, proposer_config=None) -> SegmenterRecipe:
@@ -64,7 +70,25 @@ def segmenter_recipe(args: argparse.Namespace, proposer_config=None) -> Segmente
 
 def segmenter_from_args(args: argparse.Namespace, bank: Bank, proposer_config=None) -> Segmenter:
     """The Segmenter the options describe; `proposer_config` overrides the one they give (the `gt` dataset)."""
-    return segmenter_recipe(args, proposer_config).build(bank)
+    return with_pose(args, segmenter_recipe(args, proposer_config).build(bank), bank)
+
+
+def with_pose(args: argparse.Namespace, segmenter: Segmenter, bank: Bank) -> Segmenter:
+    """The segmenter with the pose stage that --pose / --verify ask for (none without --pose)."""
+    if args.pose:
+        from ..pose.config import PoseConfig
+        from ..pose.stage import PoseStage
+
+        segmenter.pose = PoseStage.for_bank(bank, segmenter.descriptor, PoseConfig(verify=args.verify))
+    return segmenter
+
+
+def check_pose_arguments(args: argparse.Namespace) -> None:
+    """--verify needs --pose."""
+    if args.verify and not args.pose:
+        from ..errors import CnosError
+
+        raise CnosError("--verify needs --pose: the masks are verified by the posed model")
 
 
 def overlay_from_args(args: argparse.Namespace) -> OverlayConfig:

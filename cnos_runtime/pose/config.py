@@ -1,0 +1,52 @@
+"""The pose stage's settings."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..errors import CnosError
+
+
+@dataclass(frozen=True)
+class PoseConfig:
+    """hypotheses: how many of the best templates by descriptor similarity, and as many of those whose coarse
+    pose verifies best (every template's, screened at `screen_samples` pixels), are refined;
+    refine: ICP with depth, the silhouette search without; depth_tolerance: the depth agreement tolerance, a
+    fraction of the object's diameter; margin: the window rendered around a detection, a fraction of its box;
+    verify_samples: pixels per render when hypotheses are compared; search_samples / search_evaluations:
+    pixels per render and renders of the RGB-only search;
+    verify: let the posed model fix the masks (see `pose.masks`)."""
+
+    hypotheses: int = 5
+    refine: bool = True
+    depth_tolerance: float = 0.05
+    margin: float = 0.25
+    verify_samples: int = 4096
+    screen_samples: int = 1024
+    search_samples: int = 1600
+    search_evaluations: int = 160
+    verify: bool = False
+
+    def __post_init__(self) -> None:
+        samples = (self.verify_samples, self.screen_samples, self.search_samples)
+        if self.hypotheses < 1 or self.search_evaluations < 1 or min(samples) < 16:
+            raise CnosError(f"PoseConfig: hypotheses and search_evaluations must be >= 1 and the samples >= 16, "
+                            f"got {self.hypotheses}, {self.search_evaluations} and {samples}")
+        if not 0 < self.depth_tolerance < 1 or self.margin < 0:
+            raise CnosError(f"PoseConfig: depth_tolerance must be in (0, 1) and margin >= 0, got "
+                            f"{self.depth_tolerance}, {self.margin}")
+
+
+@dataclass(frozen=True)
+class MaskRules:
+    """How `PoseConfig.verify` uses a pose (see `pose.masks`): accept_fit / accept_agreement: the fit of
+    silhouette and mask and the depth agreement from which the silhouette replaces the mask; split_share /
+    split_pixels: the part of the mask the silhouette leaves that is posed again as another instance;
+    max_splits: how often; floor: score x (floor + (1 - floor) x pose score)."""
+
+    accept_fit: float = 0.7
+    accept_agreement: float = 0.6
+    split_share: float = 0.3
+    split_pixels: int = 64
+    max_splits: int = 2
+    floor: float = 0.5

@@ -1,0 +1,157 @@
+"""`cnos segment --pose` and `cnos infer-bop --pose` through the CLI on a synthetic asymmetric object: the poses
+land on the entries and in BOP's pose CSV; bad input is a one-line error with nothing written."""
+
+import json
+
+import numpy as np
+import pytest
+from helpers.pose_synthetic import K, look_at, rotation_angle, scene, shaded, synthetic_model, write_pose_pack
+from PIL import Image
+
+from cnos_runtime.cli import main
+from cnos_runtime.pose.refine import rotation_from_vector
+from cnos_runtime.pose_results import read_pose_results
+
+DEPTH_SCALE = 0.1
+WALL = 650.0  # mm
+
+
+@pytest.fixture(scope="module")
+def bank_file(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("posebank")
+    pack = write_pose_pack(folder / "pack")
+    out = folder / "lite0.safetensors"
+    assert main(["bank", str(pack), "--descriptor", "efficientnet_lite0", "--out", str(out)]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def truth():
+    R, _ = look_at((0.3, -0.5, 0.8))
+    return rotation_from_vector(np.array([0.05, -0.08, 0.1])) @ R, np.array([25.0, -15.0, 420.0])
+
+
+@pytest.fixture
+def rgbd(tmp_path, truth):
+    depth, mask = scene(synthetic_model(views=4), *truth)
+    Image.fromarray(shaded(depth)).save(tmp_path / "image.png")
+    depth = np.where(mask, depth, WALL)  # the object in front of a wall
+    Image.fromarray(np.round(depth / DEPTH_SCALE).astype(np.uint16)).save(tmp_path / "depth.png")
+    camera = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "depth_scale": DEPTH_SCALE}
+    (tmp_path / "camera.json").write_text(json.dumps(camera))
+    return tmp_path
+
+
+def segment(folder, bank_file, *extra):
+    return main(["segment", str(folder / "image.png"), "--bank", str(bank_file), "--proposals", "classical",
+                 "--threshold", "0.0", "--out", str(folder / "out" / "results.json"), "--pose", *extra])
+
+
+def whole_object(folder):
+    """The pose of the detection of the whole object (the proposer also cuts out parts of it): the largest."""
+    entries = json.loads((folder / "out" / "results.json").read_text())
+    assert entries and all(len(entry["R"]) == 9 and len(entry["t"]) == 3 for entry in entries)
+    whole = max(entries, key=lambda entry: entry["bbox"][2] * entry["bbox"][3])
+    return np.reshape(whole["R"], (3, 3)), np.asarray(whole["t"]), whole
+
+
+def test_segment_pose_with_depth(rgbd, bank_file, truth):
+    assert segment(rgbd, bank_file, "--depth", str(rgbd / "depth.png"), "--camera", str(rgbd / "camera.json"),
+                   "--vis", str(rgbd / "vis")) == 0
+    R, t, best = whole_object(rgbd)
+    assert np.linalg.norm(t - truth[1]) < 10.0
+    assert rotation_angle(R, truth[0]) < 10.0
+    assert best["pose_score"] > 0.7 and best["pose_time"] > 0
+    assert (rgbd / "vis" / "image.png").is_file()
+
+
+def test_segment_pose_rgb_only(rgbd, bank_file, truth):
+    assert segment(rgbd, bank_file, "--camera", str(rgbd / "camera.json")) == 0
+    _, t, _ = whole_object(rgbd)
+    assert abs(t[2] - truth[1][2]) < 0.15 * truth[1][2]
+    assert np.linalg.norm(t[:2] / t[2] - truth[1][:2] / truth[1][2]) < 0.03  # the direction of the object
+
+
+def test_pose_needs_the_camera_and_verify_needs_pose(rgbd, bank_file, capsys):
+    assert segment(rgbd, bank_file) == 1
+    assert "--pose needs the camera intrinsics" in capsys.readouterr().err
+    assert main(["segment", str(rgbd / "image.png"), "--bank", str(bank_file), "--proposals", "classical",
+                 "--out", str(rgbd / "out" / "results.json"), "--verify"]) == 1
+    assert "--verify needs --pose" in capsys.readouterr().err
+    assert not (rgbd / "out").exists()
+
+
+@pytest.mark.parametrize("damage, message", [("model", "no triangles"), ("pack", "template pack")])
+def test_missing_or_bad_pack_model_is_one_line_error(rgbd, damage, message, capsys):
+    pack = write_pose_pack(rgbd / "pack", views=4)
+    bank = rgbd / "bank.safetensors"
+    assert main(["bank", str(pack), "--descriptor", "efficientnet_lite0", "--out", str(bank)]) == 0
+    capsys.readouterr()
+    if damage == "model":
+        (pack / "models" / "obj_000001.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\nend_header\n")
+    else:
+        (pack / "pack.json").unlink()
+    assert segment(rgbd, bank, "--camera", str(rgbd / "camera.json")) == 1
+    error = capsys.readouterr().err.strip()
+    assert message in error and len(error.splitlines()) == 1
+    assert ("obj_000001.ply" if damage == "model" else str(pack)) in error
+    assert not (rgbd / "out").exists()
+
+
+def test_verify_splits_a_merged_detection_and_grows_a_partial_one(bank_file, truth):
+    """The Python API: a Segmenter's Detections through PoseStage(verify=True)."""
+    import torch
+
+    from cnos_runtime.bank import load_bank
+    from cnos_runtime.descriptors import build_descriptor
+    from cnos_runtime.masks import MaskRegions
+    from cnos_runtime.pose.config import PoseConfig
+    from cnos_runtime.pose.stage import PoseStage
+    from cnos_runtime.segmenter import Detections
+
+    model = synthetic_model(views=4)
+    R, t = truth
+    other = t - np.array([0.28 * t[2], 0.0, 0.0])
+    depth0, mask0 = scene(model, R, t)
+    depth1, mask1 = scene(model, R, other)
+    depth = np.where(mask0 & (~mask1 | (depth0 < depth1)), depth0, np.where(mask1, depth1, WALL)).astype(np.float32)
+    image = shaded(np.where(depth < WALL, depth, 0))
+    partial = mask0.copy()
+    partial[:, :int(np.median(np.nonzero(mask0)[1]))] = False
+    masks = torch.from_numpy(np.stack([mask0 | mask1, partial]))
+    detections = Detections(MaskRegions.from_masks(masks), torch.tensor([[0.0, 0, 1, 1]] * 2), torch.tensor([1, 1]),
+                            torch.tensor([0.9, 0.8]))
+    bank = load_bank(bank_file)
+    stage = PoseStage.for_bank(bank, build_descriptor("efficientnet_lite0"), PoseConfig(verify=True))
+    verified = stage(image, detections, depth, K)
+    assert len(verified) == 3 and len(verified.poses) == 3 and verified.timings["pose"] > 0
+    found = sorted(float(pose.t[0]) for pose in verified.poses)
+    np.testing.assert_allclose(found, sorted([t[0], t[0], other[0]]), atol=5.0)
+    for index in range(3):  # every mask is now one instance's visible silhouette
+        mask = verified.regions.full(index).numpy()
+        truth_mask = mask0 if abs(verified.poses[index].t[0] - t[0]) < 5 else mask1 & ~(mask0 & (depth0 < depth1))
+        assert (mask & truth_mask).sum() / (mask | truth_mask).sum() > 0.85
+    assert torch.all(verified.scores[:-1] >= verified.scores[1:])
+
+
+def test_infer_bop_pose_writes_bop_pose_csv(rgbd, bank_file, truth, tmp_path):
+    from cnos_runtime.bop_io import save_json_atomic
+
+    dataset = tmp_path / "synth"
+    folder = dataset / "test" / "000000"
+    for kind in ("rgb", "depth"):
+        (folder / kind).mkdir(parents=True)
+    (folder / "rgb" / "000000.png").write_bytes((rgbd / "image.png").read_bytes())
+    (folder / "depth" / "000000.png").write_bytes((rgbd / "depth.png").read_bytes())
+    save_json_atomic(folder / "scene_camera.json", {"0": {"cam_K": K.ravel(), "depth_scale": DEPTH_SCALE}})
+    save_json_atomic(dataset / "test_targets_bop19.json", [{"scene_id": 0, "im_id": 0, "obj_id": 1, "inst_count": 1}])
+    out = tmp_path / "out"
+    assert main(["infer-bop", str(dataset), "--proposals", "classical", "--method", "posed", "--bank",
+                 str(bank_file), "--out", str(out), "--threshold", "0.0", "--pose"]) == 0
+    entries = json.loads((out / "posed_synth-test.json").read_text())
+    rows = read_pose_results(out / "posed_synth-test.csv")
+    assert len(rows) == len(entries) > 0
+    whole = max(range(len(entries)), key=lambda i: entries[i]["bbox"][2] * entries[i]["bbox"][3])
+    assert np.linalg.norm(rows[whole].t - truth[1]) < 10.0
+    assert rows[whole].time >= entries[whole]["time"] > 0
+    assert not list(out.glob(".*"))  # no temporary left behind
