@@ -1,6 +1,8 @@
 """Banks refused on load: stale against their pack, non-finite descriptors; errors name the bank's file."""
 
+import dataclasses
 import shutil
+from pathlib import Path
 
 import pytest
 import torch
@@ -13,10 +15,19 @@ from cnos_runtime.proposals import build_proposer
 from cnos_runtime.segmenter import Segmenter
 
 
+@pytest.fixture(scope="module")
+def built_once(tmp_path_factory, lite0):
+    """One pack and its Lite0 bank, built once for the module (tests get their own copies)."""
+    pack = write_pack(tmp_path_factory.mktemp("bank_checks") / "pack", obj_ids=(1, 2), views=2, size=32)
+    return pack, build_bank(pack, lite0, progress=False)
+
+
 @pytest.fixture
-def built(tmp_path, lite0):
-    pack = write_pack(tmp_path / "pack", obj_ids=(1, 2), views=2, size=32)
-    bank = build_bank(pack, lite0, progress=False)
+def built(tmp_path, built_once):
+    """A copy of the pack and its bank, saved: the bank records the copy, so a test may change either."""
+    pack = Path(shutil.copytree(built_once[0], tmp_path / "pack"))
+    bank = dataclasses.replace(built_once[1], descriptors=built_once[1].descriptors.clone(),
+                               metadata={**built_once[1].metadata, "pack_path": str(pack.resolve())})
     return pack, save_bank(bank, tmp_path / "bank.safetensors"), bank
 
 
