@@ -35,6 +35,13 @@ def pack(tmp_path):
     return load_pack(write_pack(tmp_path / "pack", obj_ids=(3, 5), views=3))
 
 
+@pytest.fixture(scope="module")
+def vits14_built(tmp_path_factory, vits14):
+    """A pack like `pack` and its ViT-S bank, built once for the tests that only read them."""
+    pack = load_pack(write_pack(tmp_path_factory.mktemp("vits14") / "pack", obj_ids=(3, 5), views=3))
+    return pack, build_bank(pack, vits14, progress=False)
+
+
 def test_build_bank_shapes_values_and_metadata(pack, vits14, capsys):
     bank = build_bank(pack, vits14, progress=True)
     assert "bank (dinov2_vits14)" in capsys.readouterr().err  # the tqdm bar
@@ -58,8 +65,8 @@ def test_build_bank_shapes_values_and_metadata(pack, vits14, capsys):
     assert bank.preprocess_config == PreprocessConfig()
 
 
-def test_sam6d_tensors_patches_rotations_and_points(pack, vits14):
-    bank = build_bank(pack, vits14, progress=False)
+def test_sam6d_tensors_patches_rotations_and_points(vits14_built, vits14):
+    pack, bank = vits14_built
     assert bank.patches.shape == (2, 3, 256, 384) and bank.patches.dtype == torch.float16
     for index, obj in enumerate(pack.objects):
         tokens = vits14.model.forward_features(crop_templates(obj.load_rgbs(), obj.load_masks()))[:, 1:]
@@ -104,8 +111,8 @@ def test_a_version_1_bank_works_for_cnos_and_is_refused_for_sam6d(pack, lite0, t
         loaded.check_sam6d(str(out))
 
 
-def test_save_load_round_trip_is_one_file(pack, vits14, tmp_path):
-    bank = build_bank(pack, vits14, progress=False)
+def test_save_load_round_trip_is_one_file(vits14_built, vits14, tmp_path):
+    bank = vits14_built[1]
     out = tmp_path / "banks" / "bank.safetensors"
     save_bank(bank, out)
     assert [p.name for p in out.parent.iterdir()] == ["bank.safetensors"]
@@ -115,8 +122,8 @@ def test_save_load_round_trip_is_one_file(pack, vits14, tmp_path):
     assert load_bank(out, expected_descriptor="dinov2_vits14").descriptor_name == "dinov2_vits14"
 
 
-def test_other_descriptor_or_weights_are_refused(pack, vits14, lite0, tmp_path):
-    out = save_bank(build_bank(pack, vits14, progress=False), tmp_path / "bank.safetensors")
+def test_other_descriptor_or_weights_are_refused(vits14_built, lite0, tmp_path):
+    out = save_bank(vits14_built[1], tmp_path / "bank.safetensors")
     with pytest.raises(CnosError, match=r"bank\.safetensors: bank was built with descriptor 'dinov2_vits14', "
                                         r"not 'efficientnet_lite0'"):
         load_bank(out, expected_descriptor=lite0)
@@ -197,6 +204,7 @@ def test_lite0_bank_recognises_a_template_colour(tmp_path, lite0):
         assert int(scores.argmax()) == index, scores
 
 
+@pytest.mark.slow  # a `cnos bank` subprocess: imports torch and builds the bank again
 def test_a_full_disk_names_the_bank_file_and_keeps_the_old_bank(pack, lite0, tmp_path):
     """`cnos bank` with the file size limited below the bank's size (what a full disk looks like to it)."""
     out = save_bank(build_bank(pack, lite0, progress=False), tmp_path / "existing.safetensors")

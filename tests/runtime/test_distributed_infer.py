@@ -244,7 +244,7 @@ def test_ray_actor_pool_equals_the_serial_run(local_ray, dataset_and_bank, seria
     assert local_ray.is_initialized()  # the test's session is used, not shut down
 
 
-@pytest.mark.parametrize("mode", ["serial", "ray"])
+@pytest.mark.parametrize("mode", ["serial", pytest.param("ray", marks=pytest.mark.slow)])  # ray: end to end
 def test_a_failed_run_publishes_no_overlay_and_resume_publishes_the_whole_set(
         mode, request, dataset_and_bank, serial, serial_overlays, tmp_path, capfd):
     """Image 5's mask is broken: the run fails on it and publishes no overlay, whatever the other images did;
