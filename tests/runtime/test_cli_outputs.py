@@ -49,6 +49,7 @@ def test_a_bad_second_image_is_found_before_any_work_and_leaves_no_overlay(bank_
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png", "bad.png"]
 
 
+@pytest.mark.slow  # five real segmentations (about 4 CPU-s each)
 def test_overlays_are_written_only_when_every_image_succeeds(bank_file, images, tmp_path):
     segmenter = build_segmenter(load_bank(bank_file), "classical")
     real_segment, calls = segmenter.segment, []
