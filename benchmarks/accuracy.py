@@ -3,7 +3,7 @@
 - `ablation`: the paper's ablation, AP for descriptors x proposals x view aggregations on the held-out scene
   (`scenes/heldout.toml`: objects and a seed that no test uses). Proposals and their descriptors are computed
   once per image and reused for every aggregation, so the table isolates each factor.
-- `scoring`: AP for proposers {gt, classical, rgbd, rgbd+classical} x scorings {cnos, sam6d} with
+- `scoring`: AP for proposers {gt, classical, rgbd, rgbd+classical} x scorings {cnos, sam6d, sam6d+} with
   EfficientNet-Lite0, on `heldout.toml` and the harder `cluttered.toml`, with the median seconds per image of
   each stage (wall and CPU) and the load average.
 - `real`: the LINEMOD example in ../shared/data/real/lm_example (RGB-D, obj 5): the IoU of the top obj-5
@@ -44,22 +44,24 @@ from cnos_runtime.bank import build_bank  # noqa: E402
 from cnos_runtime.config import (  # noqa: E402
     AGGREGATIONS,
     SAM2_MODEL_TYPES,
-    SCORINGS,
     MatchingConfig,
     Sam2Config,
     SegmenterConfig,
+    segmenter_config,
 )
 from cnos_runtime.depth import read_camera  # noqa: E402
 from cnos_runtime.descriptors import RANDOM_WEIGHTS, build_descriptor  # noqa: E402
 from cnos_runtime.evaluation import evaluate  # noqa: E402
 from cnos_runtime.images import load_rgb  # noqa: E402
 from cnos_runtime.infer_bop import target_images  # noqa: E402
-from cnos_runtime.matching import match  # noqa: E402
 from cnos_runtime.memory import fix_mmap_threshold  # noqa: E402
 from cnos_runtime.preprocess import geometry_boxes, proposal_image  # noqa: E402
 from cnos_runtime.proposals import build_proposer  # noqa: E402
 from cnos_runtime.proposals.filter import filter_proposals  # noqa: E402
 from cnos_runtime.results import detection_entries, write_results_atomic  # noqa: E402
+from cnos_runtime.scoring import SCORERS  # noqa: E402
+from cnos_runtime.scoring.base import describe  # noqa: E402
+from cnos_runtime.scoring.matching import match  # noqa: E402
 from cnos_runtime.segmenter import Detections, Segmenter  # noqa: E402
 
 DESCRIPTORS = {"efficientnet_lite0": None, "dinov2_vits14 (random)": RANDOM_WEIGHTS}
@@ -69,8 +71,8 @@ SCENES = ("heldout", "cluttered")
 LM_EXAMPLE = REPO.parent / "shared" / "data" / "real" / "lm_example"
 LM_OBJ_ID = 5
 # (proposer, scoring) pairs run on the LINEMOD example
-REAL_RUNS = (("rgbd", "sam6d"), ("rgbd", "cnos"), ("rgbd+classical", "sam6d"), ("classical", "cnos"),
-             ("classical", "sam6d"))
+REAL_RUNS = (("rgbd", "sam6d"), ("rgbd", "sam6d+"), ("rgbd", "cnos"), ("rgbd+classical", "sam6d"),
+             ("rgbd+classical", "sam6d+"), ("classical", "cnos"), ("classical", "sam6d"), ("classical", "sam6d+"))
 
 
 def render(work: Path, scene: str, images: int, samples: int) -> tuple[Path, object]:
@@ -112,7 +114,7 @@ def describe_proposals(segmenter: Segmenter, layout, proposer_name: str, propose
         geometry = segmenter.preprocess.geometry
         image = proposal_image(image, geometry)
         proposals = filter_proposals(proposer(image, **context), segmenter.config.proposal_filter, geometry)
-        query = segmenter.describe(image, proposals.regions)
+        query = describe(segmenter.descriptor, image, proposals, segmenter.preprocess, segmenter.config.proposal_chunk)
         described.append((scene_id, im_id, proposals, query, time.perf_counter() - start))
     return described
 
@@ -126,7 +128,7 @@ def evaluate_aggregation(described, bank, aggregation: str, layout, results_path
         nms_boxes = geometry_boxes(proposals.boxes, bank.preprocess_config.geometry)
         result = match(query, bank.descriptors, nms_boxes, config)
         kept = result.proposal_index
-        detections = Detections.from_regions(proposals.regions.select(kept), proposals.boxes[kept],
+        detections = Detections(proposals.regions.select(kept), proposals.boxes[kept],
                                              obj_ids[result.obj_index], result.score.float(), {"proposals": seconds})
         entries += detection_entries(detections, scene_id, im_id)
     if not entries:
@@ -210,8 +212,8 @@ def scoring_rows(work: Path, scene: str, bank, descriptor, args) -> list[tuple]:
             proposed[scene_id, im_id] = proposer(image, depth=depth, K=K, scene_id=scene_id, image_id=im_id)
             walls.append(time.perf_counter() - wall)
             cpus.append(time.process_time() - cpu)
-        for scoring in SCORINGS:
-            segmenter = Segmenter(bank, Replay(proposed), descriptor, SegmenterConfig(scoring=scoring))
+        for scoring in SCORERS:
+            segmenter = Segmenter(bank, Replay(proposed), descriptor, segmenter_config(scoring))
             entries, stages, stage_cpus = [], {"descriptors": [], "matching": []}, []
             for (scene_id, im_id), (image, depth, K) in frames.items():
                 cpu = time.process_time()
@@ -279,25 +281,21 @@ def real_table(work: Path, args) -> None:
     print("|" + " --- |" * 7)
     for proposer_name, scoring in REAL_RUNS:
         proposer = build_proposer(proposer_name)
-        segmenter = Segmenter(bank, proposer, descriptor, SegmenterConfig(scoring=scoring))
+        segmenter = Segmenter(bank, proposer, descriptor, segmenter_config(scoring))
         wall, cpu = time.perf_counter(), time.process_time()
         detections = segmenter.segment(image, depth=depth, K=K)
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
         proposals = proposer(proposal_image(image, bank.preprocess_config.geometry), depth=depth, K=K)
-        best = float(mask_ious(proposals.masks, reference).max()) if len(proposals) else 0.0
+        best = float(proposals.regions.ious(reference).max()) if len(proposals) else 0.0
         ours = detections.obj_ids == LM_OBJ_ID
         if ours.any():
             top = int(torch.nonzero(ours)[detections.scores[ours].argmax()])
-            iou, score = float(mask_ious(detections.masks[top : top + 1], reference)[0]), float(detections.scores[top])
+            iou, score = float(detections.regions.ious(reference)[top]), float(detections.scores[top])
             shown = f"{iou:.3f} | {score:.3f}"
         else:
             shown = "no detection | -"
         print(f"| {proposer_name} | {scoring} | {shown} | {best:.3f} | {wall:.1f} ({cpu:.1f}) "
               f"| {os.getloadavg()[0]:.2f} |")
-
-
-def mask_ious(masks: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
-    return (masks & reference).flatten(1).sum(1) / (masks | reference).flatten(1).sum(1).clamp(min=1)
 
 
 TABLES = {"ablation": ablation_table, "scoring": scoring_table, "real": real_table}

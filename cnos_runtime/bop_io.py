@@ -241,7 +241,9 @@ def read_depth(path: str | Path, scale: float = 1.0) -> np.ndarray:
         raise CnosError(f"{path}: depth must be a single-channel image, got shape {depth.shape}")
     if depth.dtype != np.uint16:
         raise CnosError(f"{path}: depth must be a 16-bit PNG (BOP depth), got {depth.dtype} pixels")
-    return depth.astype(np.float32) * np.float32(scale)
+    millimetres = depth.astype(np.float32)
+    millimetres *= np.float32(scale)  # in place: a huge depth map costs one float32 copy
+    return millimetres
 
 
 @dataclass(frozen=True)
@@ -292,6 +294,9 @@ class DatasetLayout:
 
     def scene_gt_info_path(self, scene_id: int) -> Path:
         return self.scene_dir(scene_id) / f"{self._suffixed('scene_gt_info')}.json"
+
+    def scene_gt_coco_path(self, scene_id: int) -> Path:
+        return self.scene_dir(scene_id) / f"{self._suffixed('scene_gt_coco')}.json"
 
     def image_path(self, scene_id: int, im_id: int) -> Path:
         """The colour (`rgb/`) or grey-level (`gray/`) image, in any BOP extension; CnosError if none exists."""

@@ -21,14 +21,19 @@ planar face instead.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 import numpy as np
-import torch
 
 from ..config import RgbdConfig
 from ..depth import check_depth
 from ..errors import CnosError
-from .base import Proposals, check_image, masks_to_size, resize_to_width
+from ..stages import StageSpec
+from .base import Proposer, check_image, resize_to_width
 from .classical import DEDUPE_GRID_STEP, deduplicate
+
+if TYPE_CHECKING:
+    from ..masks import Proposals
 
 PLANE_FIT_POINTS = 20_000  # the plane is fitted to every k-th point, at most about this many
 LIGHTNESS_WEIGHT = 0.5  # colour splits count CIELAB lightness at half weight: shading rarely cuts an object
@@ -98,12 +103,15 @@ def colour_parts(lab: np.ndarray, superpixels: np.ndarray, mask: np.ndarray,
 class RgbdProposer:
     """Support plane (RANSAC) + 3D clusters (DBSCAN) + colour cuts, on the image resized to `input_width`."""
 
-    needs_depth = True
-
     def __init__(self, config: RgbdConfig | None = None):
         self.config = config or RgbdConfig()
 
-    def __call__(self, image: np.ndarray, *, depth=None, K=None, **context) -> Proposals:
+    def __call__(self, image: np.ndarray, *, depth: np.ndarray | None = None, K: np.ndarray | None = None,
+                 **context: Any) -> Proposals:
+        import torch
+
+        from ..masks import Proposals
+
         check_image(image)
         if depth is None or K is None:
             raise CnosError("the rgbd proposer needs depth and camera intrinsics: call it with depth= (float32 "
@@ -120,14 +128,14 @@ class RgbdProposer:
         K = K.copy()  # the pixel grid scaled about pixel centres
         K[:2, :2] *= scale
         K[:2, 2] = (K[:2, 2] + 0.5) * scale - 0.5
-        masks, scores = self.propose(small, depth, K)
-        if not masks:
+        found, found_scores = self.propose(small, depth, K)
+        if not found:
             return Proposals.empty(image.shape[:2])
-        masks, scores = np.stack(masks), np.asarray(scores, dtype=np.float32)
+        masks, scores = np.stack(found), np.asarray(found_scores, dtype=np.float32)
         kept = deduplicate(masks[:, ::DEDUPE_GRID_STEP, ::DEDUPE_GRID_STEP], scores, config.dedupe_iou,
                            config.max_proposals)
-        full = masks_to_size(torch.from_numpy(masks[kept]), image.shape[:2])
-        return Proposals.from_masks(full, torch.from_numpy(scores[kept]))
+        return Proposals.from_small_masks(torch.from_numpy(masks[kept]), torch.from_numpy(scores[kept]),
+                                          image.shape[:2])
 
     def propose(self, image: np.ndarray, depth: np.ndarray, K: np.ndarray) -> tuple[list[np.ndarray], list[float]]:
         """Masks (at the resized resolution) and scores of the clusters and their colour parts."""
@@ -153,8 +161,8 @@ class RgbdProposer:
         if standing.sum() < config.cluster_min_points:
             return [], []
         eps = config.cluster_eps_px * float(np.median(z[standing])) / float(np.mean(K.diagonal()[:2]))
-        cluster_ids = np.asarray(cloud.select_by_index(np.flatnonzero(standing)).cluster_dbscan(
-            eps=eps, min_points=config.cluster_min_points))
+        standing_cloud = cloud.select_by_index(np.flatnonzero(standing))  # type: ignore[arg-type]  # pybind takes arrays
+        cluster_ids = np.asarray(standing_cloud.cluster_dbscan(eps=eps, min_points=config.cluster_min_points))
         label_map = np.full(depth.shape, -1, dtype=np.int64)
         label_map[rows[standing], cols[standing]] = cluster_ids
         unassigned = ~valid
@@ -188,8 +196,11 @@ class RgbdProposer:
         return masks, scores
 
 
-def build_rgbd_proposer(weights=None, device: str = "cpu", config: RgbdConfig | None = None) -> RgbdProposer:
+def build_rgbd_proposer(weights=None, device: str = "cpu", config: RgbdConfig | None = None) -> Proposer:
     """The depth proposer; `weights` and `device` are accepted for the registry and must be unset."""
     if weights is not None:
         raise CnosError(f"the rgbd proposer uses no weights, but got {weights}")
     return RgbdProposer(config or RgbdConfig())
+
+
+SPEC = StageSpec(name="rgbd", build=build_rgbd_proposer, config=RgbdConfig, needs_depth=True)

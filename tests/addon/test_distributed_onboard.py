@@ -6,11 +6,17 @@ all cores: poses, K, masks, depth, models and manifest must be identical, RGB wi
 
 import json
 import os
+import re
 import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -87,8 +93,9 @@ def test_ray_pack_equals_the_serial_pack(local_ray, models, serial_pack, tmp_pat
     assert leftovers(report.pack) == []
 
 
-def task_pids(name: str) -> list[int]:
-    """This machine's Ray worker processes running the task `name` (Ray titles them ray::NAME)."""
+def task_pids(name: str, ancestor: int) -> list[int]:
+    """Ray worker processes running the task `name` (Ray titles them ray::NAME) that descend from the process
+    `ancestor` (the Ray runtime a `--ray` run started): other runs' workers on this machine are left alone."""
     pids = []
     for entry in Path("/proc").iterdir():
         try:
@@ -96,26 +103,81 @@ def task_pids(name: str) -> list[int]:
                 pids.append(int(entry.name))
         except OSError:
             continue
-    return pids
+    return [pid for pid in pids if ancestor in ancestors(pid)]
+
+
+def ancestors(pid: int) -> list[int]:
+    """The parent, grandparent, ... of a process (empty once it is gone)."""
+    chain = []
+    while pid > 1:
+        try:
+            pid = int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            break
+        chain.append(pid)
+    return chain
+
+
+def run_and_kill(command: list, task: str, victim: Callable[[list[int]], int | None],
+                 timeout: float = 900) -> tuple[int, str, str]:
+    """Run a CLI `command`; kill the worker that victim(rendering) names, given those of its Ray workers running
+    `task` that render (each makes its scratch folder when it begins, core/render.py); returns the exit status,
+    stdout and stderr."""
+    process = subprocess.Popen([str(a) for a in command], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+    output = {}
+    reader = threading.Thread(target=lambda: output.update(zip(("out", "err"), process.communicate(), strict=True)))
+    reader.start()
+    scratch = Path(tempfile.gettempdir()) / f"cnos_render_{socket.gethostname()}_"
+    deadline, killed = time.monotonic() + timeout, None
+    try:
+        while killed is None and process.poll() is None and time.monotonic() < deadline:
+            rendering = [pid for pid in task_pids(task, ancestor=process.pid) if Path(f"{scratch}{pid}").is_dir()]
+            killed = victim(rendering)
+            if killed is not None:
+                os.kill(killed, signal.SIGKILL)
+            time.sleep(0.01)
+        reader.join(timeout=max(1.0, deadline - time.monotonic()))
+    finally:
+        if process.poll() is None:
+            process.kill()
+        reader.join()
+    assert killed is not None, f"no worker was killed mid-run: {output.get('err')}"
+    return process.returncode, output["out"], output["err"]
+
+
+def own_lines(stderr: str) -> list[str]:
+    """The lines of stderr but the progress bar's (tqdm redraws it with carriage returns)."""
+    return [line for line in re.split(r"[\r\n]", stderr) if line.strip() and not re.match(r"\s*\d+%\|", line)]
 
 
 @pytest.mark.slow
-def test_a_killed_worker_is_retried_and_the_pack_still_equals_the_serial_pack(local_ray, models, serial_pack,
-                                                                              tmp_path):
+def test_a_killed_worker_is_retried_and_the_pack_still_equals_the_serial_pack(models, serial_pack, tmp_path):
+    names = {3: "box.stl", 5: "cone.ply", 9: "ball.glb"}
     killed = []
 
-    def kill_one_worker(step):
-        if step.done >= 2 and not killed:  # a few views of some object are on disk
-            pids = task_pids("_onboard_object")
-            if pids:
-                os.kill(pids[0], signal.SIGKILL)
-                killed.append(step.done)
+    def victim(rendering: list[int]) -> int | None:
+        """The one worker rendering, once the one unfinished object with views on disk has a few: its object."""
+        views = Counter(path.parent.parent.name for path in tmp_path.glob(".pack.partial-*/templates/*/rgb/*.png"))
+        unfinished = [int(folder) for folder, count in views.items() if 2 <= count < TINY.views]
+        if len(rendering) == 1 and len(unfinished) == 1:
+            killed.append(names[unfinished[0]])
+            return rendering[0]
+        return None
 
-    steps = onboard_steps_ray([models / "box.stl", models / "cone.ply", models / "ball.glb"], tmp_path / "pack",
-                              TINY, obj_ids=[3, 5, 9], workers=2)
-    report = run_steps(steps, kill_one_worker)
-    assert killed and killed[0] < 36, "no worker was killed mid-run"
-    ray_files, serial_files = files(report.pack), files(serial_pack)
+    out = tmp_path / "pack"
+    returncode, stdout, stderr = run_and_kill(
+        [sys.executable, "-m", "blender_addon.cli", *(models / name for name in names.values()),
+         "--out", out, "--views", TINY.views, "--samples", TINY.samples, "--resolution", TINY.resolution,
+         "--lighting", TINY.lighting, "--seed", TINY.seed, "--obj-ids", *names, "--ray", "--workers", 2],
+        "_onboard_object", victim)
+    assert returncode == 0, stderr
+    # Ray's notes on the dead worker and its retried task may not show: the program's own lines only.
+    assert stdout.splitlines() == [str(out)]
+    assert own_lines(stderr) == [
+        f"cnos-onboard: onboarding 3 model(s) into {out} on 2 Ray worker(s)",
+        f"cnos-onboard: a Ray worker died; Ray retried its task ({models / killed[0]})"], stderr
+    ray_files, serial_files = files(out), files(serial_pack)
     assert sorted(ray_files) == sorted(serial_files)
     for name, path in serial_files.items():
         if "/rgb/" not in name and not name.endswith("contact_sheet.png"):
@@ -250,22 +312,28 @@ def test_scene_rendered_on_ray_equals_the_serial_render(local_ray, scene_spec, s
 
 @pytest.mark.slow
 def test_killed_scene_workers_are_retried_and_the_dataset_still_equals_the_serial_render(
-        local_ray, scene_spec, serial_scene, tmp_path):
-    killed, seen = [], []
+        scene_spec, serial_scene, tmp_path):
+    chunks, killed = [(0, 2), (2, 5)], []  # 5 images in two chunks
 
-    def kill_the_workers(step):  # both chunks, once an image is on disk: the one that reported renders it again
-        seen.append(step)
-        if step.done >= 1 and not killed:
-            pids = task_pids("_render_images")
-            for pid in pids:
-                os.kill(pid, signal.SIGKILL)
-            killed.append((step.done, len(pids)))
+    def victim(rendering: list[int]) -> int | None:
+        """The one worker rendering, once the one unfinished chunk has an image on disk: its chunk's."""
+        images = {int(path.stem) for path in tmp_path.glob(".tinyray.partial-*/*/*/rgb/*.png")}
+        unfinished = [(a, b) for a, b in chunks if images & set(range(a, b)) and not set(range(a, b)) <= images]
+        if len(rendering) == 1 and len(unfinished) == 1:
+            killed.append(f"{unfinished[0][0] + 1}-{unfinished[0][1]}")
+            return rendering[0]
+        return None
 
-    distributed = run_steps(render_scene_steps_ray(scene_spec, tmp_path / "tinyray", workers=2), kill_the_workers)
-    assert killed and killed[0][0] < 5 and killed[0][1] >= 1, "no worker was killed mid-run"
-    counts = [step.done for step in seen]
-    assert counts == sorted(counts) and counts.count(5) == 1  # each image counted once, retried or not
-    assert_same_dataset(distributed, serial_scene)
+    out = tmp_path / "tinyray"
+    returncode, stdout, stderr = run_and_kill(
+        [sys.executable, "-m", "blender_addon.scenes.cli", scene_spec.path, "--out", out, "--ray", "--workers", 2],
+        "_render_images", victim)
+    assert returncode == 0, stderr
+    assert stdout.splitlines() == [f"{out} (test split, 5 images of tinyray)"]
+    assert own_lines(stderr) == [
+        "cnos-render-scene: tinyray: 5 images in 2 Ray task(s)",
+        f"cnos-render-scene: a Ray worker died; Ray retried its task (images {killed[0]} of 5)"], stderr
+    assert_same_dataset(out, serial_scene)
 
 
 def test_render_scene_ray_without_the_extra_is_a_one_line_error(tmp_path):
