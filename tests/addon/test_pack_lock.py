@@ -1,7 +1,6 @@
 """Output folders under an OS lock and a commit journal: concurrent runs keep every object, crashes at any
 step of a commit are recovered without ever bringing an old folder back."""
 
-import importlib.util
 import json
 import os
 import signal
@@ -54,11 +53,10 @@ def test_two_onboard_runs_at_once_keep_both_objects(tmp_path):
 
 
 def train_pbr_dataset(folder: Path) -> Path:
-    """The runtime tests' synthetic train_pbr split (tests/runtime/synthetic_bop.py), loaded from its file."""
-    spec = importlib.util.spec_from_file_location("synthetic_bop", REPO / "tests" / "runtime" / "synthetic_bop.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    module.write_train_pbr(folder, np.random.default_rng(0))
+    """The runtime tests' synthetic train_pbr split (tests/helpers/synthetic_bop.py)."""
+    from helpers.synthetic_bop import write_train_pbr
+
+    write_train_pbr(folder, np.random.default_rng(0))
     return folder
 
 
