@@ -7,11 +7,10 @@
 - `lmo`: LM-O dev (../shared/data/real/lmo_dev, real, RGB only: no depth, no masks): `classical` proposals,
   RGB-only poses with and without the silhouette search; MSSD and MSPD only (VSD needs the depth images).
 
-The poses are of the pack's models, moved into the frame of the dataset's models (`frame_offsets`: the add-on
-puts an asset's origin at its base, the scene renderer centres the dataset's models). The rendered datasets
-have no `models_eval/`: their `models/` are used as the evaluation models (a view in WORK), and their
-models_info.json has no symmetries, so a pose of a symmetric object (tape roll, hex nut) that
-is right up to its symmetry counts as wrong. Usage:
+The templates are onboarded from the dataset's own models (`models/obj_*.ply`, as a BOP user onboards BOP's
+models), so the pose stage's poses, which are of the onboarded files, are in the dataset's model frame. The
+rendered datasets have no `models_eval/`: their `models/` are used as the evaluation models (a view in WORK);
+their models_info.json lists the symmetries the assets declare (scenes/assets/*.symmetries.json). Usage:
   python benchmarks/pose.py [--work DIR] [--tables scenes,lmo] [--scenes heldout,cluttered]
       [--proposers gt,rgbd,rgbd+classical] [--images 12] [--lmo-images 20] [--lmo-pack PACK]
 """
@@ -75,24 +74,8 @@ def pose_ar(csv: Path, dataset: Path) -> dict:
             "AR_MSPD": recalls.get("mspd")}
 
 
-def frame_offsets(pose_models: dict, dataset: Path) -> dict[int, np.ndarray]:
-    """Per object, where the dataset model's frame origin lies in the pack model's frame (the add-on puts an
-    asset's origin at its base, the scene renderer's dataset models are centred): the difference of the two
-    meshes' box centres, so that a pose of the pack model becomes one of the dataset model by t + R c."""
-    import trimesh
-
-    offsets = {}
-    for obj_id, model in pose_models.items():
-        vertices = trimesh.load(dataset / "models" / f"obj_{obj_id:06d}.ply", force="mesh", process=False).vertices
-        pack_centre = (model.points.min(axis=0) + model.points.max(axis=0)) / 2
-        offsets[obj_id] = pack_centre - (np.min(vertices, axis=0) + np.max(vertices, axis=0)) / 2
-    return offsets
-
-
-def pose_rows(stage: PoseStage, detected: list, frames: dict, use_depth: bool,
-              offsets: dict[int, np.ndarray]) -> tuple[list[PoseRow], dict]:
-    """Pose every image's detections; rows for the CSV (poses of the dataset's models, `frame_offsets`) and
-    the seconds per detection of each step."""
+def pose_rows(stage: PoseStage, detected: list, frames: dict, use_depth: bool) -> tuple[list[PoseRow], dict]:
+    """Pose every image's detections; rows for the CSV and the seconds per detection of each step."""
     rows, steps = [], {"coarse": [], "refine": [], "image_cpu": []}
     for (scene_id, im_id), detections in detected:
         image, depth, K = frames[scene_id, im_id]
@@ -103,10 +86,8 @@ def pose_rows(stage: PoseStage, detected: list, frames: dict, use_depth: bool,
         for index, estimate in enumerate(detections.poses):
             steps["coarse"].append(estimate.seconds - estimate.refine_seconds)
             steps["refine"].append(estimate.refine_seconds)
-            obj_id = int(detections.obj_ids[index])
-            t = estimate.t + estimate.R @ offsets.get(obj_id, np.zeros(3))
-            rows.append(PoseRow(scene_id, im_id, obj_id, float(detections.scores[index]) * estimate.score,
-                                estimate.R, t, seconds))
+            rows.append(PoseRow(scene_id, im_id, int(detections.obj_ids[index]),
+                                float(detections.scores[index]) * estimate.score, estimate.R, estimate.t, seconds))
     return rows, steps
 
 
@@ -138,9 +119,9 @@ def scenes_table(work: Path, args) -> None:
     rows = []
     for scene in args.scenes:
         dataset, spec = render(work, scene, args.images, args.samples)
-        models = [(obj.obj_id, obj.model.resolve()) for obj in spec.objects]
-        name = "pack-" + "-".join(f"{obj_id}{model.stem}" for obj_id, model in models) + f"-{args.views}"
-        pack = onboarded(work, name, [model for _, model in models], [obj_id for obj_id, _ in models], args.views)
+        obj_ids = [obj.obj_id for obj in spec.objects]
+        pack = onboarded(work, f"pack-{dataset.name}-models-{args.views}",
+                         [dataset / "models" / f"obj_{obj_id:06d}.ply" for obj_id in obj_ids], obj_ids, args.views)
         bank = build_bank(pack, descriptor, progress=False)
         pose_models = load_models(pack, bank.obj_ids)
         layout = bop_io.DatasetLayout(dataset, "test")
@@ -149,7 +130,6 @@ def scenes_table(work: Path, args) -> None:
                    for scene_id in {scene_id for scene_id, _ in images}}
         frames = {key: load_frame(layout, cameras, *key) for key in images}
         evaluated = evaluation_copy(dataset, work)
-        offsets = frame_offsets(pose_models, dataset)
         for proposer_name in args.proposers:
             proposer = build_proposer(proposer_name, config=layout if proposer_name == "gt" else None)
             proposed = {(scene_id, im_id): proposer(proposal_image(image, bank.preprocess_config.geometry),
@@ -162,7 +142,7 @@ def scenes_table(work: Path, args) -> None:
                     if (mode == "depth") != use_depth:
                         continue
                     stage = PoseStage(bank, descriptor, pose_models, PoseConfig(refine=refine))
-                    pose, steps = pose_rows(stage, detected, frames, use_depth, offsets)
+                    pose, steps = pose_rows(stage, detected, frames, use_depth)
                     method = f"bench{proposer_name.replace('+', 'plus')}{mode}{'refined' if refine else 'coarse'}"
                     csv = write_pose_results(work / f"{method}_{dataset.name}-test.csv", pose)
                     ar = pose_ar(csv, evaluated)
@@ -204,7 +184,7 @@ def lmo_table(work: Path, args) -> None:
     rows = []
     for refine in (True, False):
         stage = PoseStage(bank, descriptor, pose_models, PoseConfig(refine=refine))
-        pose, steps = pose_rows(stage, detected, frames, False, frame_offsets(pose_models, LMO))
+        pose, steps = pose_rows(stage, detected, frames, False)
         csv = write_pose_results(work / f"bench{'refined' if refine else 'coarse'}_lmo-test.csv", pose)
         ar = pose_ar(csv, targets)
         rows.append(("LM-O dev", "classical", "rgb", refine, ar, len(pose), steps, os.getloadavg()[0]))

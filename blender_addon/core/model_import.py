@@ -13,8 +13,18 @@ from .errors import InputError
 EXTENSIONS = (".ply", ".obj", ".gltf", ".glb", ".stl")
 AUTO_MM_ABOVE = 10.0
 """--units auto: a model larger than 10 units along any axis is taken to be in mm (10 m objects are rare)."""
+Y_UP_TO_Z_UP = ((1.0, 0.0, 0.0), (0.0, 0.0, -1.0), (0.0, 1.0, 0.0))
+IMPORT_AXES = {".ply": None, ".stl": None, ".obj": Y_UP_TO_Z_UP, ".gltf": Y_UP_TO_Z_UP, ".glb": Y_UP_TO_Z_UP}
+"""The rotation Blender's importer applies, by extension (None: none): OBJ and glTF are Y-up files and become
+Z-up, (x, y, z) -> (x, -z, y); PLY and STL keep their axes."""
 PLAUSIBLE_DIAMETER_M = (1e-3, 10.0)
 """--units auto: a diameter outside 1 mm .. 10 m after the decision gets a warning (the units are likely wrong)."""
+
+
+def file_axes(path) -> np.ndarray:
+    """3x3: the rotation from the model file's axes to the imported mesh's (Blender's importer's convention)."""
+    axes = IMPORT_AXES.get(Path(path).suffix.lower())
+    return np.eye(3) if axes is None else np.array(axes, dtype=np.float64)
 
 
 def _run_importer(path: Path) -> None:

@@ -11,9 +11,11 @@ import numpy as np
 from ..core import blend, bop_format
 from ..core.errors import InputError
 from ..core.model_export import write_bop_model
+from ..core.model_import import file_axes
 from ..core.png import write_png
 from .build import BuiltScene
 from .spec import SceneSpec
+from .symmetries import load_symmetries, models_info_symmetries
 
 MIN_TARGET_VISIB = 0.1
 """test_targets_bop19.json counts the instances at least 10 % visible, as the BOP 19 targets do; less visible
@@ -56,13 +58,18 @@ class DatasetWriter:
     def write_models(self) -> None:
         """models/ as BOP has them: mm, the origin at the centre of the 3D bounding box (scene_gt's poses are
         shifted to match, see add_image), vertex normals, and a textured mesh's texture_u/v with its PNG beside
-        (obj_XXXXXX.png), else vertex colours."""
+        (obj_XXXXXX.png), else vertex colours; models_info.json lists the symmetries a model file declares
+        beside it (`symmetries`), moved into the written model's frame."""
         infos = {}
+        model_files = {entry.obj_id: entry.model for entry in self.spec.objects}
         for obj_id, obj in sorted(self.built.models.items()):
             vertices_mm = blend.vertices(obj.data) * 1000.0 - self.model_centres[obj_id]
             normals = blend.vertex_normals(obj.data)
             write_bop_model(self.root / "models" / f"obj_{obj_id:06d}.ply", obj, vertices_mm, normals)
             infos[str(obj_id)] = bop_format.models_info_entry(vertices_mm)
+            model_file = model_files[obj_id]
+            infos[str(obj_id)].update(models_info_symmetries(load_symmetries(model_file), file_axes(model_file),
+                                                             self.model_centres[obj_id]))
         bop_format.write_json_atomic(self.root / "models" / "models_info.json", infos)
         K = self.built.K
         bop_format.write_json_atomic(self.root / "camera.json", {

@@ -15,6 +15,7 @@ from typing import Any
 
 from ..core.config import UNITS
 from ..core.errors import InputError
+from .symmetries import load_symmetries
 
 SPLITS = ("test", "train_pbr")
 IMAGE_FORMATS = ("auto", "png", "jpg")  # auto: .jpg for train_pbr (as BlenderProc writes it), .png otherwise
@@ -278,6 +279,8 @@ def _object(path: Path, where: str, entry: dict, target: bool) -> ObjectSpec:
         raise InputError(f"{path}: {where} model file not found: {model}")
     if target and "obj_id" not in entry:
         raise InputError(f"{path}: {where} needs an integer 'obj_id' (>= 1)")
+    if target:
+        load_symmetries(model)  # a bad sidecar is refused before anything is rendered
     orientation = entry.get("orientation")
     if orientation is not None:
         _choice(path, f"{where}.orientation", orientation, ORIENTATIONS)

@@ -11,10 +11,18 @@ Appearances cover the three kinds of BOP models:
 - uniform grey, no colour at all (like T-LESS): ``bracket``, ``plug``, ``hex_nut``.
 scenes/tabletop.toml targets soup_can, cereal_box, mug, ring, bracket and bottle; scenes/heldout.toml targets
 book, tape_roll, plug and hex_nut, so benchmarks can measure objects the tests never used.
+
+Symmetries (`SYMMETRIES`, considering shape and colour as BOP does: a rotation is a symmetry when the model
+looks the same after it) are written beside a model as ``NAME.symmetries.json`` with BOP's models_info keys,
+``symmetries_discrete`` (4x4 row-major, mm, excluding the identity) and ``symmetries_continuous`` ({axis,
+offset}), in the model file's frame; the scene renderer moves them into its centred dataset models' frame.
+Models without a symmetry (the textured ones, whose prints differ face to face; the mug's handle; the ring's
+hue wheel; the bracket) have no sidecar.
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -275,6 +283,42 @@ def hex_nut():
     return mesh.vertices, mesh.faces
 
 
+# ---------------------------------------------------------------- symmetries (model file frame, mm)
+def z_turn(angle_deg: float) -> np.ndarray:
+    """4x4: the rotation by `angle_deg` about the model's z axis."""
+    angle = np.radians(angle_deg)
+    matrix = np.eye(4)
+    matrix[:2, :2] = [[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]]
+    return matrix
+
+
+def x_flip(height: float) -> np.ndarray:
+    """4x4: the half turn about the x axis through z = height / 2 (upside down, same place)."""
+    return np.array([[1, 0, 0, 0], [0, -1, 0, 0], [0, 0, -1, height], [0, 0, 0, 1]], float)
+
+
+Z_AXIS = {"axis": [0.0, 0.0, 1.0], "offset": [0.0, 0.0, 0.0]}
+SYMMETRIES = {
+    # revolved profile, colour by radius only, the same seen from above and below
+    "tape_roll": {"symmetries_continuous": [Z_AXIS], "symmetries_discrete": [x_flip(48.0)]},
+    # a hexagonal prism with a hexagonal bore (6 sections), uniform grey: 6 turns x upside down, less the identity
+    "hex_nut": {"symmetries_discrete": [z_turn(60.0 * k) for k in range(1, 6)]
+                + [z_turn(60.0 * k) @ x_flip(30.0) for k in range(6)]},
+    # stepped cone, uniform grey: any turn about its axis, no flip (the base is wider)
+    "plug": {"symmetries_continuous": [Z_AXIS]},
+    # colour in bands along z, red cap on top
+    "bottle": {"symmetries_continuous": [Z_AXIS]},
+}
+
+
+def write_symmetries(name: str, declared: dict) -> None:
+    content = {key: [np.round(matrix, 12).ravel().tolist() for matrix in value] if key == "symmetries_discrete"
+               else value for key, value in declared.items()}
+    lines = [f' "{key}": [\n' + ",\n".join(f"  {json.dumps(item)}" for item in value) + "\n ]"
+             for key, value in sorted(content.items())]
+    (HERE / f"{name}.symmetries.json").write_text("{\n" + ",\n".join(lines) + "\n}\n")
+
+
 def main() -> None:
     can_texture().save(HERE / "soup_can.png", optimize=True)
     v, f, uv = soup_can()
@@ -290,6 +334,8 @@ def main() -> None:
     for name, make in [("bracket", bracket), ("plug", plug), ("hex_nut", hex_nut)]:
         v, f = make()
         write_ply(HERE / f"{name}.ply", v, f)
+    for name, declared in SYMMETRIES.items():
+        write_symmetries(name, declared)
     total = sum(p.stat().st_size for p in HERE.iterdir() if p.suffix in (".ply", ".png"))
     print(f"wrote assets to {HERE} ({total / 1024:.0f} KiB)")
 

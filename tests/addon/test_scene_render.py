@@ -481,3 +481,41 @@ units = "m"
     assert box_colour[1] > box_colour[0] + 30  # green: the GLB's own material
     assert table[:, 0].std() > 10  # the stripes of the table texture
     assert json.loads((out / "render_info.json").read_text())["amodal_masks"] is False
+
+
+def test_models_info_lists_the_declared_symmetries_in_the_dataset_models_frame(tmp_path):
+    """The hex nut's and the tape roll's sidecars (scenes/assets/*.symmetries.json, in their files' frame with
+    the origin at the base) reach models_info.json moved to the centred model: each discrete symmetry maps the
+    written model's vertices onto its vertices, the continuous axis goes through the origin; the book has none."""
+    spec = write_spec(tmp_path, f"""
+name = "symmetric"
+seed = 1
+[render]
+images = 1
+resolution = [48, 36]
+samples = 1
+denoise = false
+[[objects]]
+obj_id = 1
+model = "{ASSETS / 'hex_nut.ply'}"
+[[objects]]
+obj_id = 2
+model = "{ASSETS / 'tape_roll.ply'}"
+[[objects]]
+obj_id = 3
+model = "{ASSETS / 'book.ply'}"
+""")
+    out = tmp_path / "symmetric"
+    assert scene_cli([str(spec), "--out", str(out)]) == 0
+    info = json.loads((out / "models" / "models_info.json").read_text())
+    assert len(info["1"]["symmetries_discrete"]) == 11 and "symmetries_continuous" not in info["1"]
+    assert len(info["2"]["symmetries_discrete"]) == 1
+    assert info["2"]["symmetries_continuous"] == [{"axis": [0.0, 0.0, 1.0], "offset": [0.0, 0.0, 0.0]}]
+    assert not {"symmetries_discrete", "symmetries_continuous"} & set(info["3"])
+    for obj_id in ("1", "2"):
+        vertices = trimesh.load(out / "models" / f"obj_{int(obj_id):06d}.ply", process=False).vertices
+        assert np.abs(vertices.min(axis=0) + vertices.max(axis=0)).max() < 1e-3  # centred
+        for values in info[obj_id]["symmetries_discrete"]:
+            matrix = np.reshape(values, (4, 4))
+            distance, _ = cKDTree(vertices).query(vertices @ matrix[:3, :3].T + matrix[:3, 3])
+            assert distance.max() < 1e-3, f"obj {obj_id}: a symmetry moves a vertex {distance.max():.3f} mm off"
