@@ -16,7 +16,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
 
@@ -34,6 +34,10 @@ MANIFEST_NAME = "pack.json"
 MODELS_INFO = "models/models_info.json"
 RGB_DIR, MASK_DIR, MASK_VISIB_DIR, DEPTH_DIR = "rgb", "mask", "mask_visib", "depth"
 SCENE_CAMERA, SCENE_GT, SCENE_GT_INFO = "scene_camera.json", "scene_gt.json", "scene_gt_info.json"
+MODEL_TO_SOURCE = "model_to_source"
+"""An object entry's {"R": 9 numbers row-major, "t": 3 numbers mm}: X_source = R X_model + t, from the pack
+model's frame to the frame of the file the user onboarded; an entry without it (older packs, train_pbr packs,
+whose model is the dataset's file) has the identity."""
 EMPTY_BOX = [-1, -1, -1, -1]  # the [x, y, w, h] of an empty mask, as bop_toolkit's calc_gt_info writes it
 
 
@@ -174,6 +178,7 @@ class PackObject:
     model_path: Path
     diameter_mm: float | None
     views: tuple[TemplateView, ...]
+    model_to_source: np.ndarray = field(default_factory=lambda: np.eye(4))  # 4x4, MODEL_TO_SOURCE
 
     @property
     def rgb_paths(self) -> list[Path]:
@@ -323,13 +328,33 @@ def _load_object(root: Path, entry: Any, index: int, manifest_path: Path, major:
             K=cameras[view_id]["cam_K"],
         ))
     diameter = entry.get("diameter_mm")
+    to_source = _model_to_source(entry.get(MODEL_TO_SOURCE), manifest_path, f"{where}.{MODEL_TO_SOURCE}")
     return PackObject(
         obj_id=obj_id,
         name=str(entry.get("name", f"obj_{obj_id:06d}")),
         model_path=model_path,
         diameter_mm=None if diameter is None else float(diameter),
         views=tuple(views),
+        model_to_source=to_source,
     )
+
+
+def _model_to_source(value: Any, manifest_path: Path, where: str) -> np.ndarray:
+    """The 4x4 of an entry's MODEL_TO_SOURCE (the identity when absent); CnosError when it is not a rigid
+    transformation."""
+    matrix = np.eye(4)
+    if value is None:
+        return matrix
+    try:
+        R = np.asarray(value["R"], dtype=np.float64).reshape(3, 3)
+        t = np.asarray(value["t"], dtype=np.float64).reshape(3)
+    except (KeyError, TypeError, ValueError):
+        raise CnosError(f"{manifest_path}: {where} must be {{\"R\": 9 numbers, \"t\": 3 numbers}}") from None
+    if not (np.isfinite(R).all() and np.isfinite(t).all() and np.allclose(R @ R.T, np.eye(3), atol=1e-6)
+            and np.linalg.det(R) > 0):
+        raise CnosError(f"{manifest_path}: {where} is not a rotation (orthonormal, det 1) and a finite translation")
+    matrix[:3, :3], matrix[:3, 3] = R, t
+    return matrix
 
 
 def load_pack(path: str | Path) -> TemplatePack:

@@ -16,7 +16,8 @@ from .contact_sheet import contact_sheet
 from .errors import InputError
 from .manifest import addon_version
 from .model_export import write_bop_model
-from .model_import import check_model_file, import_model, units_warning
+from .model_import import check_model_file, file_axes, import_model, units_warning
+from .pack_layout import MODEL_TO_SOURCE
 from .render import create_render_scene, render_view
 from .steps import Progress, run_steps
 from .viewpoints import icosphere_viewpoints, look_at
@@ -34,6 +35,7 @@ class _Model:
     source_sha256: str
     owned: bool
     note: str
+    to_source: np.ndarray  # 3x3: the written model's axes to the source's (no translation: origins are kept)
 
 
 def _check_ids(models: list, obj_ids) -> list[int] | None:
@@ -84,13 +86,14 @@ def _prepare(model, units: str, scene) -> _Model:
         digest = hashlib.sha256(np.asarray(model.matrix_world).tobytes())
         digest.update(blend.vertices(model.data, np.float32).tobytes())
         scene.collection.objects.link(model)
-        return _Model(model, model.name, digest.hexdigest(), False, f"object {model.name}")
+        return _Model(model, model.name, digest.hexdigest(), False, f"object {model.name}", np.eye(3))
     path = Path(model)
     obj = import_model(path, units)
     for collection in list(obj.users_collection):
         collection.objects.unlink(obj)
     scene.collection.objects.link(obj)
-    return _Model(obj, path.stem, pack.sha256_file(path), True, f"{path.name}: {obj['cnos_units_reason']}")
+    return _Model(obj, path.stem, pack.sha256_file(path), True, f"{path.name}: {obj['cnos_units_reason']}",
+                  file_axes(path).T)
 
 
 def _release(model: _Model, scene) -> None:
@@ -208,7 +211,8 @@ def render_object(setup: RenderSetup, model, obj_id: int, pack_dir: Path,
     finally:
         _release(prepared, scene)
     entry = {"obj_id": obj_id, "name": prepared.name, "model": pack.model_file(obj_id),
-             "source_sha256": prepared.source_sha256, "diameter_mm": info["diameter"], "views": config.views}
+             "source_sha256": prepared.source_sha256, "diameter_mm": info["diameter"], "views": config.views,
+             MODEL_TO_SOURCE: {"R": (prepared.to_source + 0.0).ravel().tolist(), "t": [0.0, 0.0, 0.0]}}
     return entry, info
 
 

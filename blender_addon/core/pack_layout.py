@@ -6,6 +6,9 @@ The runtime defines the same in cnos_runtime/pack.py; tests/runtime/test_pack_co
 FORMAT, VERSION = "cnos-template-pack", 2
 MANIFEST = "pack.json"
 RGB_DIR, MASK_DIR, MASK_VISIB_DIR, DEPTH_DIR = "rgb", "mask", "mask_visib", "depth"
+MODEL_TO_SOURCE = "model_to_source"
+"""An object entry's {"R": 9 numbers row-major, "t": 3 numbers mm}: X_source = R X_model + t, from the pack
+model's frame to the frame of the file the user onboarded (absent: the identity)."""
 
 
 def object_folder(obj_id: int) -> str:

@@ -17,7 +17,8 @@ from .render import Window
 
 @dataclass(frozen=True)
 class PoseEstimate:
-    """Model-to-camera R (3, 3) and t (3,) mm; `score` the verification score in [0, 1]; `view` the template
+    """Model-to-camera R (3, 3) and t (3,) mm (of the pack's model; `PoseStage` reports them of the source
+    model); `score` the verification score in [0, 1]; `view` the template
     the pose came from; `seconds` the coarse + refinement + verification time (`refine_seconds` of it)."""
 
     R: np.ndarray

@@ -1,9 +1,11 @@
-"""What the pose stage knows of each object: its mesh (renderer), surface points with normals, and its
-templates' poses, intrinsics and image sizes, read once from the template pack."""
+"""What the pose stage knows of each object: its mesh (renderer), surface points with normals, its templates'
+poses, intrinsics and image sizes, and the transform from the pack model's frame to the frame of the model
+file the user onboarded, read once from the template pack. The stage works in the pack model's frame and
+reports poses of the source model (`source_pose`)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +21,8 @@ POINT_SEED = 0
 @dataclass
 class ObjectModel:
     """One object: renderer, points/normals [M, 3] (model frame, mm), template R [V, 3, 3], t [V, 3] (mm),
-    K [V, 3, 3], and the diagonal in pixels [V] and centre (u, v) [V, 2] of each template's mask box."""
+    K [V, 3, 3], the diagonal in pixels [V] and centre (u, v) [V, 2] of each template's mask box, and
+    `to_source` (4x4: X_source = R X_model + t, the pack's `model_to_source`)."""
 
     obj_id: int
     model_path: Path
@@ -31,10 +34,18 @@ class ObjectModel:
     intrinsics: np.ndarray
     template_sizes: np.ndarray
     template_centres: np.ndarray
+    to_source: np.ndarray = field(default_factory=lambda: np.eye(4))
 
     @property
     def diameter(self) -> float:
         return self.renderer.diameter
+
+    def source_pose(self, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A model-to-camera pose of the pack's model as one of the source model: with X_model =
+        A^T (X_source - a), R_source = R A^T and t_source = t - R_source a."""
+        A, a = self.to_source[:3, :3], self.to_source[:3, 3]
+        R_source = np.asarray(R, dtype=np.float64) @ A.T
+        return R_source, np.asarray(t, dtype=np.float64) - R_source @ a
 
 
 def surface_points(mesh, count: int = SURFACE_POINTS, seed: int = POINT_SEED) -> tuple[np.ndarray, np.ndarray]:
@@ -76,7 +87,7 @@ def object_model(pack: TemplatePack, obj_id: int) -> ObjectModel:
     boxes = [box_size_and_centre(mask_box(mask)) for mask in obj.load_masks()]
     return ObjectModel(obj_id, obj.model_path, MeshRenderer(mesh), points, normals, poses[:, :3, :3],
                        poses[:, :3, 3], obj.K, np.array([size for size, _ in boxes]),
-                       np.stack([centre for _, centre in boxes]))
+                       np.stack([centre for _, centre in boxes]), obj.model_to_source)
 
 
 def load_models(pack: TemplatePack | str | Path, obj_ids) -> dict[int, ObjectModel]:

@@ -1,10 +1,11 @@
 """The pose stage on a Segmenter's Detections: ranks each detection's templates by descriptor similarity, poses
 it (`estimate.estimate_pose`) and, with `PoseConfig.verify`, lets the posed model fix the masks
-(`masks.verified_masks`). The Detections come back with `poses` (one PoseEstimate per detection) and a `pose`
-stage time."""
+(`masks.verified_masks`). The Detections come back with `poses` (one PoseEstimate per detection, posing the
+model file the user onboarded: `ObjectModel.source_pose`) and a `pose` stage time."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 
@@ -74,9 +75,15 @@ class PoseStage:
                                            shape, depth, self.config))
         if self.config.verify:
             detections, estimates = self._verified(detections, estimates, orders, shape, depth, K)
-        detections.poses = estimates
+        detections.poses = [self.in_source_frame(estimate, obj_id)
+                            for estimate, obj_id in zip(estimates, detections.obj_ids.tolist(), strict=True)]
         detections.timings["pose"] = time.perf_counter() - start
         return detections
+
+    def in_source_frame(self, estimate: PoseEstimate, obj_id) -> PoseEstimate:
+        """The estimate with R, t of the source model (the file onboarded), not the pack's."""
+        R, t = self.models[int(obj_id)].source_pose(estimate.R, estimate.t)
+        return dataclasses.replace(estimate, R=R, t=t)
 
     def _verified(self, detections, estimates: list[PoseEstimate], orders, shape, depth, K):
         """Detections whose masks and scores the poses verified (split proposals add detections)."""

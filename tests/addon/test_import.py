@@ -153,3 +153,32 @@ def test_ply_positions_are_read_as_stored_in_ascii_and_binary(shared_real, tmp_p
                  binary]:
         expected = trimesh.load(path, process=False).vertices
         np.testing.assert_allclose(read_ply_positions(path, read_ply_header(path)), expected, rtol=1e-6)
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".obj", ".glb"])
+def test_the_pack_records_the_frame_of_the_file_onboarded(tmp_path, suffix):
+    """An off-centred asymmetric model onboarded from a Z-up PLY and from Y-up OBJ / glTF files (Blender's
+    importers turn those): the manifest's model_to_source maps the pack's model onto the file's vertices."""
+    import json
+
+    from scipy.spatial import cKDTree
+
+    from blender_addon.core.config import OnboardConfig
+    from blender_addon.core.onboard import onboard
+
+    box = trimesh.creation.box(extents=[60.0, 30.0, 12.0])
+    post = trimesh.creation.box(extents=[8.0, 8.0, 40.0], transform=trimesh.transformations.translation_matrix(
+        [22.0, 9.0, 20.0]))
+    mesh = trimesh.util.concatenate([box, post])
+    mesh.apply_translation([140.0, -60.0, 35.0])  # far from the origin
+    source = tmp_path / f"model{suffix}"
+    mesh.export(source)
+    out = onboard([source], tmp_path / "pack", OnboardConfig(views=12, samples=1, resolution=32, depth=False),
+                  obj_ids=[3])
+    (entry,) = json.loads((out / "pack.json").read_text())["objects"]
+    R = np.reshape(entry["model_to_source"]["R"], (3, 3))
+    t = np.asarray(entry["model_to_source"]["t"])
+    assert np.allclose(R, np.eye(3)) == (suffix == ".ply")
+    model = trimesh.load(out / entry["model"], process=False).vertices
+    distance, _ = cKDTree(np.asarray(mesh.vertices)).query(model @ R.T + t)
+    assert distance.max() < 1e-3

@@ -84,8 +84,9 @@ def shaded(depth: np.ndarray, colour=(200, 120, 40), background=(90, 90, 90)) ->
     return image
 
 
-def write_pose_pack(root, obj_id: int = 1, views: int = 24, size: int = 128):
-    """A template pack of the asymmetric mesh with `views` templates rendered by the pose stage's renderer."""
+def write_pose_pack(root, obj_id: int = 1, views: int = 24, size: int = 128, model_to_source: dict | None = None):
+    """A template pack of the asymmetric mesh with `views` templates rendered by the pose stage's renderer (and
+    the manifest's `model_to_source`, when given)."""
     from pathlib import Path
 
     import open3d as o3d
@@ -116,6 +117,8 @@ def write_pose_pack(root, obj_id: int = 1, views: int = 24, size: int = 128):
         pack.write_object_files(folder, cameras, scene_gt)
         objects = [{"obj_id": obj_id, "name": "asymmetric", "model": pack.model_file(obj_id),
                     "source_sha256": pack.sha256_file(model), "diameter_mm": renderer.diameter, "views": views}]
+        if model_to_source is not None:
+            objects[0][pack.MODEL_TO_SOURCE] = model_to_source
         pack.write_manifest(temp, {"created_by": {"tool": "tests", "version": "0"},
                                    "viewpoints": {"source": "synthetic", "count": views}, "objects": objects},
                             {obj_id: {"diameter": renderer.diameter}})

@@ -65,6 +65,22 @@ def test_segment_pose_with_depth(rgbd, bank_file, truth):
     assert (rgbd / "vis" / "image.png").is_file()
 
 
+@pytest.mark.timeout(400)  # a bank of its own, then a segmentation
+def test_poses_are_of_the_source_model_the_pack_records(rgbd, truth, tmp_path):
+    """A pack whose model_to_source says the onboarded file is the pack's model turned and moved (X_source =
+    A X_model + a): the poses written are of that file, (R A^T, t - R A^T a), not of the pack's model."""
+    A, a = rotation_from_vector(np.array([0.0, 0.0, np.pi / 2])) @ rotation_from_vector(np.array([0.4, 0, 0])), \
+        np.array([30.0, -20.0, 10.0])
+    pack = write_pose_pack(tmp_path / "moved-pack", model_to_source={"R": A.ravel().tolist(), "t": a.tolist()})
+    bank = tmp_path / "moved.safetensors"
+    assert main(["bank", str(pack), "--descriptor", "efficientnet_lite0", "--out", str(bank)]) == 0
+    assert segment(rgbd, bank, "--depth", str(rgbd / "depth.png"), "--camera", str(rgbd / "camera.json")) == 0
+    R, t, _ = whole_object(rgbd)
+    R_source = truth[0] @ A.T
+    assert rotation_angle(R, R_source) < 10.0 and rotation_angle(R, truth[0]) > 45.0
+    assert np.linalg.norm(t - (truth[1] - R_source @ a)) < 10.0
+
+
 def test_segment_pose_rgb_only(rgbd, bank_file, truth):
     assert segment(rgbd, bank_file, "--camera", str(rgbd / "camera.json")) == 0
     _, t, _ = whole_object(rgbd)

@@ -58,6 +58,7 @@ def test_addon_pack_writer_takes_its_names_from_the_layout_module():
 def test_format_manifest_and_written_version_agree(layout):
     assert (layout.FORMAT, layout.MANIFEST, layout.VERSION) == (pack.PACK_FORMAT, pack.MANIFEST_NAME,
                                                                pack.PACK_VERSION)
+    assert layout.MODEL_TO_SOURCE == pack.MODEL_TO_SOURCE
 
 
 @pytest.mark.parametrize("obj_id", [1, 7, 42, 999999])

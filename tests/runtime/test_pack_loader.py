@@ -98,6 +98,30 @@ def test_manifest_listing_more_views_than_exist(pack_dir):
         load_pack(pack_dir)
 
 
+def test_model_to_source_is_read_and_absent_means_identity(pack_dir):
+    assert all(np.array_equal(obj.model_to_source, np.eye(4)) for obj in load_pack(pack_dir).objects)
+    R = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])
+    edit_manifest(pack_dir, lambda m: m["objects"][1].update(model_to_source={"R": R.ravel().tolist(),
+                                                                               "t": [1.0, 2.0, -3.0]}))
+    first, second = load_pack(pack_dir).objects
+    np.testing.assert_array_equal(first.model_to_source, np.eye(4))
+    np.testing.assert_array_equal(second.model_to_source[:3, :3], R)
+    np.testing.assert_array_equal(second.model_to_source[:3], np.column_stack([R, [1.0, 2.0, -3.0]]))
+
+
+@pytest.mark.parametrize("value, message", [
+    ({"R": [1, 0, 0, 0, 1, 0, 0, 0, 1]}, "must be"),
+    ({"R": [1, 0, 0], "t": [0, 0, 0]}, "must be"),
+    ({"R": [2, 0, 0, 0, 1, 0, 0, 0, 1], "t": [0, 0, 0]}, "is not a rotation"),
+    ({"R": [-1, 0, 0, 0, 1, 0, 0, 0, 1], "t": [0, 0, 0]}, "is not a rotation"),  # a mirror
+    ({"R": [1, 0, 0, 0, 1, 0, 0, 0, 1], "t": [0, "x", 0]}, "must be"),
+])
+def test_bad_model_to_source_is_refused_naming_the_manifest(pack_dir, value, message):
+    edit_manifest(pack_dir, lambda m: m["objects"][0].update(model_to_source=value))
+    with pytest.raises(CnosError, match=rf"pack\.json: objects\[0\]\.model_to_source {message}"):
+        load_pack(pack_dir)
+
+
 @pytest.mark.parametrize("model, message", [
     ("../outside.ply", r"contains '\.\.'"),
     ("models/../../outside.ply", r"contains '\.\.'"),
