@@ -240,12 +240,11 @@ def estimate_errors(rows: list[PoseRow], layout: bop_io.DatasetLayout, targets: 
     estimates: dict[tuple[int, int, int], list[PoseRow]] = defaultdict(list)
     for row in rows:
         estimates[row.scene_id, row.im_id, row.obj_id].append(row)
-    renderer = None
+    renderers: dict = {}
     if "vsd" in types:
-        from .depth_render import DepthRenderer
+        from .depth_render import MeshRenderer
 
-        renderer = DepthRenderer({obj_id: (m.points, m.triangles) for obj_id, m in models.items()},
-                                 VSD_PIXEL_OFFSET)
+        renderers = {obj_id: MeshRenderer(m.points, m.triangles, VSD_PIXEL_OFFSET) for obj_id, m in models.items()}
     results, ground_truth, widths = [], {}, {}
     bar = tqdm(total=sum(len(images) for images in targets.values()), desc="pose errors", unit="image",
                disable=not progress)
@@ -259,7 +258,7 @@ def estimate_errors(rows: list[PoseRow], layout: bop_io.DatasetLayout, targets: 
             image = ImageScene(layout, scene_id, im_id, scene, "vsd" in types)
             ground_truth[scene_id][im_id] = (image.gts, image.infos)
             results += image_errors(image, scene_id, im_id, im_targets, estimates, models, types, config,
-                                    vsd_delta, renderer)
+                                    vsd_delta, renderers)
             bar.update()
     bar.close()
     return results, ground_truth, widths
@@ -267,8 +266,9 @@ def estimate_errors(rows: list[PoseRow], layout: bop_io.DatasetLayout, targets: 
 
 def image_errors(image: ImageScene, scene_id: int, im_id: int, im_targets: dict, estimates: dict,
                  models: dict[int, Model], types, config: PoseEvalConfig, vsd_delta: float,
-                 renderer) -> list[EstimateErrors]:
-    """The errors of the best inst_count estimates of each target object of one image."""
+                 renderers: dict) -> list[EstimateErrors]:
+    """The errors of the best inst_count estimates of each target object of one image (`renderers`: the
+    depth renderer of each object, for VSD)."""
     shape = None if image.dist_test is None else image.dist_test.shape  # VSD renders at the depth image's size
     gt_depth: dict[int, np.ndarray] = {}
     results = []
@@ -288,9 +288,9 @@ def image_errors(image: ImageScene, scene_id: int, im_id: int, im_targets: dict,
                         errors["vsd"][gt_id] = [1.0] * len(config.vsd_taus)
                     else:
                         if est_depth is None:
-                            est_depth = renderer.render(obj_id, row.R, row.t, image.K, shape[1], shape[0])
+                            est_depth = renderers[obj_id].image(row.R, row.t, image.K, shape[1], shape[0])
                         if gt_id not in gt_depth:
-                            gt_depth[gt_id] = renderer.render(obj_id, R_g, t_g, image.K, shape[1], shape[0])
+                            gt_depth[gt_id] = renderers[obj_id].image(R_g, t_g, image.K, shape[1], shape[0])
                         errors["vsd"][gt_id] = pose_errors.vsd(est_depth, gt_depth[gt_id], image.dist_test, image.K,
                                                                vsd_delta, config.vsd_taus, model.diameter)
                 if "mssd" in types:

@@ -8,11 +8,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..depth_render import Window
 from .coarse import hypotheses
 from .config import PoseConfig
 from .models import ObjectModel
 from .refine import Verification, icp, observed_points, silhouette_search, trim_outliers, verify
-from .render import Window
 
 
 @dataclass(frozen=True)

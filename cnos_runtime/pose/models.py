@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..depth_render import MeshRenderer
 from ..errors import CnosError
 from ..pack import TemplatePack, load_pack
-from .render import MeshRenderer, load_mesh
 
 SURFACE_POINTS = 2048
 POINT_SEED = 0
@@ -46,6 +46,25 @@ class ObjectModel:
         A, a = self.to_source[:3, :3], self.to_source[:3, 3]
         R_source = np.asarray(R, dtype=np.float64) @ A.T
         return R_source, np.asarray(t, dtype=np.float64) - R_source @ a
+
+
+def load_mesh(path: str | Path):
+    """The triangle mesh at `path` (PLY, OBJ, ...) as Open3D's legacy TriangleMesh; CnosError naming the file
+    when it is missing, unreadable or has no triangles."""
+    import open3d as o3d
+
+    path = Path(path)
+    if not path.is_file():
+        raise CnosError(f"{path}: model file not found (the pose stage renders the object's model)")
+    mesh = o3d.io.read_triangle_mesh(str(path))
+    if len(mesh.triangles) == 0 or not np.isfinite(np.asarray(mesh.vertices)).all():
+        raise CnosError(f"{path}: the model has no triangles (or non-finite vertices); it cannot be rendered")
+    return mesh
+
+
+def mesh_renderer(mesh) -> MeshRenderer:
+    """The renderer of an Open3D legacy TriangleMesh."""
+    return MeshRenderer(np.asarray(mesh.vertices), np.asarray(mesh.triangles))
 
 
 def surface_points(mesh, count: int = SURFACE_POINTS, seed: int = POINT_SEED) -> tuple[np.ndarray, np.ndarray]:
@@ -85,7 +104,7 @@ def object_model(pack: TemplatePack, obj_id: int) -> ObjectModel:
     points, normals = surface_points(mesh)
     poses = obj.poses
     boxes = [box_size_and_centre(mask_box(mask)) for mask in obj.load_masks()]
-    return ObjectModel(obj_id, obj.model_path, MeshRenderer(mesh), points, normals, poses[:, :3, :3],
+    return ObjectModel(obj_id, obj.model_path, mesh_renderer(mesh), points, normals, poses[:, :3, :3],
                        poses[:, :3, 3], obj.K, np.array([size for size, _ in boxes]),
                        np.stack([centre for _, centre in boxes]), obj.model_to_source)
 

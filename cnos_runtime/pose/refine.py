@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..depth_render import Window
 from .models import ObjectModel
-from .render import Window
 
 
 @dataclass(frozen=True)

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from cnos_runtime.pose.models import ObjectModel, box_size_and_centre, mask_box, surface_points
-from cnos_runtime.pose.render import MeshRenderer, Window
+from cnos_runtime.depth_render import Window
+from cnos_runtime.pose.models import ObjectModel, box_size_and_centre, mask_box, mesh_renderer, surface_points
 
 K = np.array([[500.0, 0.0, 159.5], [0.0, 500.0, 119.5], [0.0, 0.0, 1.0]])
 SHAPE = (240, 320)
@@ -46,7 +46,7 @@ def fibonacci(count: int) -> np.ndarray:
 
 def synthetic_model(views: int = 42, obj_id: int = 1) -> ObjectModel:
     mesh = asymmetric_mesh()
-    renderer = MeshRenderer(mesh)
+    renderer = mesh_renderer(mesh)
     points, normals = surface_points(mesh)
     rotations, translations, sizes, centres = [], [], [], []
     for direction in fibonacci(views):
@@ -96,7 +96,7 @@ def write_pose_pack(root, obj_id: int = 1, views: int = 24, size: int = 128, mod
 
     root = Path(root)
     mesh = asymmetric_mesh()
-    renderer = MeshRenderer(mesh)
+    renderer = mesh_renderer(mesh)
     K_t = np.array([[150.0, 0.0, (size - 1) / 2], [0.0, 150.0, (size - 1) / 2], [0.0, 0.0, 1.0]])
     with pack.pack_writer(root) as temp:
         model = temp / pack.model_file(obj_id)

@@ -5,14 +5,14 @@ import numpy as np
 import pytest
 from helpers.pose_synthetic import SHAPE, K, rotation_angle, scene, synthetic_model
 
+from cnos_runtime.depth_render import Window
 from cnos_runtime.errors import CnosError
 from cnos_runtime.pose.coarse import ray, rotation_between, template_pose
 from cnos_runtime.pose.config import MaskRules, PoseConfig
 from cnos_runtime.pose.estimate import estimate_pose
 from cnos_runtime.pose.masks import verified_masks
-from cnos_runtime.pose.models import mask_box
+from cnos_runtime.pose.models import load_mesh, mask_box
 from cnos_runtime.pose.refine import perturbed, rotation_from_vector
-from cnos_runtime.pose.render import Window, load_mesh
 
 
 @pytest.fixture(scope="module")

@@ -57,12 +57,11 @@ def test_mssd_and_mspd_of_known_perturbations():
 
 
 def test_depth_renderer_matches_an_independent_rasteriser():
-    from cnos_runtime.depth_render import DepthRenderer
+    from cnos_runtime.depth_render import MeshRenderer
 
-    renderer = DepthRenderer({obj_id: model for obj_id, model in ped.MODELS.items()})
     for obj_id, (vertices, faces) in ped.MODELS.items():
         R, t = rotation((obj_id, 1, 2), 30.0 * obj_id), np.array([5.0 * obj_id, -8.0, 420.0])
-        ours = renderer.render(obj_id, R, t, ped.K, ped.W, ped.H)
+        ours = MeshRenderer(vertices, faces).image(R, t, ped.K, ped.W, ped.H)
         reference = rasterise_depth(vertices, faces, ped.K, R, t, (ped.H, ped.W))
         assert iou(ours > 0, reference > 0) > 0.97
         both = (ours > 0) & (reference > 0)
@@ -70,17 +69,17 @@ def test_depth_renderer_matches_an_independent_rasteriser():
 
 
 def test_vsd_is_zero_for_the_true_pose_and_one_far_away():
-    from cnos_runtime.depth_render import DepthRenderer
+    from cnos_runtime.depth_render import MeshRenderer
 
     vertices, faces = ped.MODELS[1]
     R, t = rotation((1, 0, 1), 20.0), np.array([0.0, 0.0, 450.0])
     depth = np.where((d := rasterise_depth(vertices, faces, ped.K, R, t, (ped.H, ped.W))) > 0, d, 700.0)
     dist = pose_errors.distance_image(depth.astype(np.float32), ped.K)
-    renderer = DepthRenderer({1: (vertices, faces)})
-    gt = renderer.render(1, R, t, ped.K, ped.W, ped.H)
+    renderer = MeshRenderer(vertices, faces)
+    gt = renderer.image(R, t, ped.K, ped.W, ped.H)
     taus = PoseEvalConfig().vsd_taus
     assert pose_errors.vsd(gt, gt, dist, ped.K, 15.0, taus, 78.1) == [0.0] * 10
-    moved = renderer.render(1, R, t + [100.0, 0.0, 0.0], ped.K, ped.W, ped.H)
+    moved = renderer.image(R, t + [100.0, 0.0, 0.0], ped.K, ped.W, ped.H)
     assert pose_errors.vsd(moved, gt, dist, ped.K, 15.0, taus, 78.1) == [1.0] * 10
 
 
