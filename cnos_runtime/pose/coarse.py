@@ -16,6 +16,7 @@ import torch
 
 from ..scoring.scores import visible_side_centres
 from .models import ObjectModel, box_size_and_centre
+from .refine import rotation_from_vector
 
 
 def ray(K: np.ndarray, uv) -> np.ndarray:
@@ -68,11 +69,41 @@ def place_on_depth(model: ObjectModel, poses: list, K: np.ndarray, centre: np.nd
     return [(R, t + (centre - middle)) for (R, t), middle in zip(poses, visible, strict=True)]
 
 
-def hypotheses(model: ObjectModel, views, K: np.ndarray, box, points: np.ndarray | None = None) -> list:
-    """Coarse (R, t) for each template view in `views` for a detection with xyxy `box`; with the mask's
+def hypotheses(model: ObjectModel, views, K: np.ndarray, box, points: np.ndarray | None = None,
+               turns: int = 1) -> list:
+    """Coarse (R, t) for each template view in `views` for a detection with xyxy `box`, each also turned about
+    the ray through the box centre by 360 / `turns` degree steps (view-major: hypothesis i is view i // turns;
+    a template's in-plane rotation is its up vector's, the object's may be any); with the mask's
     back-projected points [N, 3] (RGB-D), each translation is placed on the observed depth."""
     size, centre = box_size_and_centre(box)
-    poses = [template_pose(model, int(view), K, size, centre) for view in views]
+    axis = ray(K, centre)
+    spins = [rotation_from_vector(axis * 2 * np.pi * k / turns) for k in range(turns)]
+    poses = [(spin @ R, spin @ t) for view in views for R, t in [template_pose(model, int(view), K, size, centre)]
+             for spin in spins]
     if points is not None and len(points) and poses:
         poses = place_on_depth(model, poses, K, observed_centre(points))
     return poses
+
+
+def nearest_views(model: ObjectModel, rotations, K: np.ndarray, box) -> np.ndarray:
+    """For each rotation, the template whose coarse rotation for this detection (`template_pose`) is nearest
+    (the smallest angle)."""
+    size, centre = box_size_and_centre(box)
+    coarse = np.stack([template_pose(model, view, K, size, centre)[0] for view in range(len(model.rotations))])
+    traces = np.einsum("vij,nij->nv", coarse, np.stack(rotations))  # trace(R_v^T R_n)
+    return np.argmax(traces, axis=1)
+
+
+def choose(scores, rotations, model: ObjectModel, order, K: np.ndarray, box, tie: float = 0.03) -> int:
+    """The index of the candidate to keep: among those that verify within `tie` of the best score (poses the
+    shape and depth cannot tell apart, e.g. a box turned by half a turn), the one whose nearest template ranks
+    best by descriptor similarity (`order`, most similar first): the appearance decides where the geometry
+    cannot."""
+    scores = np.asarray(scores, dtype=np.float64)
+    tied = np.flatnonzero(scores >= scores.max() - tie)
+    if len(tied) == 1:
+        return int(tied[0])
+    rank = np.empty(len(order), dtype=np.int64)
+    rank[np.asarray(order, dtype=np.int64)] = np.arange(len(order))
+    views = nearest_views(model, [rotations[index] for index in tied], K, box)
+    return int(tied[np.argmin(rank[views])])

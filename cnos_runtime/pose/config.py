@@ -10,7 +10,8 @@ from ..errors import CnosError
 @dataclass(frozen=True)
 class PoseConfig:
     """hypotheses: how many of the best templates by descriptor similarity, and as many of those whose coarse
-    pose verifies best (every template's, screened at `screen_samples` pixels), are refined;
+    pose verifies best (every template's, screened at `screen_samples` pixels; with depth and refinement at
+    `turns` in-plane turns, the `screen_keep` best after a short ICP), are refined;
     refine: ICP with depth, the silhouette search without; depth_tolerance: the depth agreement tolerance, a
     fraction of the object's diameter; margin: the window rendered around a detection, a fraction of its box;
     verify_samples: pixels per render when hypotheses are compared; search_samples / search_evaluations:
@@ -23,15 +24,18 @@ class PoseConfig:
     margin: float = 0.25
     verify_samples: int = 4096
     screen_samples: int = 1024
+    turns: int = 4
+    screen_keep: int = 16
     search_samples: int = 1600
     search_evaluations: int = 160
     verify: bool = False
 
     def __post_init__(self) -> None:
         samples = (self.verify_samples, self.screen_samples, self.search_samples)
-        if self.hypotheses < 1 or self.search_evaluations < 1 or min(samples) < 16:
-            raise CnosError(f"PoseConfig: hypotheses and search_evaluations must be >= 1 and the samples >= 16, "
-                            f"got {self.hypotheses}, {self.search_evaluations} and {samples}")
+        if min(self.hypotheses, self.search_evaluations, self.turns, self.screen_keep) < 1 or min(samples) < 16:
+            raise CnosError(f"PoseConfig: hypotheses, search_evaluations, turns and screen_keep must be >= 1 and "
+                            f"the samples >= 16, got {self.hypotheses}, {self.search_evaluations}, {self.turns}, "
+                            f"{self.screen_keep} and {samples}")
         if not 0 < self.depth_tolerance < 1 or self.margin < 0:
             raise CnosError(f"PoseConfig: depth_tolerance must be in (0, 1) and margin >= 0, got "
                             f"{self.depth_tolerance}, {self.margin}")

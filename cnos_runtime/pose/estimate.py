@@ -9,10 +9,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..depth_render import Window
-from .coarse import hypotheses
+from .coarse import choose, hypotheses
 from .config import PoseConfig
 from .models import ObjectModel
-from .refine import Verification, icp, observed_points, silhouette_search, trim_outliers, verify
+from .refine import Verification, icp, observed_points, quick_icp, silhouette_search, trim_outliers, verify
 
 
 @dataclass(frozen=True)
@@ -51,18 +51,32 @@ def model_box(model: ObjectModel, R: np.ndarray, t: np.ndarray, K: np.ndarray) -
 
 def screened(model: ObjectModel, views, K, offset, points, crop, shape, depth, tolerance: float,
              config: PoseConfig) -> tuple[list, list[int]]:
-    """The coarse poses to refine and their views: the `hypotheses` best templates by descriptor similarity
-    (`views`, best first) and the `hypotheses` whose coarse pose verifies best, every template's coarse pose
-    being verified at `screen_samples` pixels."""
-    every = list(range(len(model.rotations)))
-    poses = hypotheses(model, every, K, offset, points)
+    """The coarse poses to refine and their views. Every template's coarse pose is verified at `screen_samples`
+    pixels; kept are the `hypotheses` best templates by descriptor similarity (`views`, best first) and the
+    `hypotheses` that verify best. With depth and refinement, every coarse pose is also turned in the image
+    plane (`turns`), and the `screen_keep` best-verifying ones are moved by a short ICP (`refine.quick_icp`)
+    and verified again, so that they are compared where they converge."""
+    icp_first = config.refine and points is not None and len(points) > 0
+    turns = config.turns if icp_first else 1
+    poses = hypotheses(model, range(len(model.rotations)), K, offset, points, turns)
     window = Window.around(offset, shape, config.margin, config.screen_samples)
     mask = mask_window(crop, offset, window)
     depth_window = None if depth is None else window.sample(depth)
-    scores = [verify(model, R, t, K, window, mask, depth_window, tolerance).score for R, t in poses]
-    chosen = [int(view) for view in views[:config.hypotheses]]
-    chosen += [view for view in np.argsort(scores)[::-1][:config.hypotheses].tolist() if view not in chosen]
-    return [poses[view] for view in chosen], chosen
+
+    def scores_of(candidates) -> np.ndarray:
+        return np.array([verify(model, R, t, K, window, mask, depth_window, tolerance).score for R, t in candidates])
+
+    scores = scores_of(poses)
+    chosen = [int(view) * turns for view in views[:config.hypotheses]]  # as the templates show them
+    if icp_first:
+        pool = chosen + [int(i) for i in np.argsort(scores)[::-1][:config.screen_keep] if i not in chosen]
+        moved = quick_icp(model, [poses[i] for i in pool], points)
+        for index, pose in zip(pool, moved, strict=True):
+            poses[index] = pose
+        scores = np.full(len(poses), -1.0)
+        scores[pool] = scores_of(moved)
+    chosen += [int(i) for i in np.argsort(scores)[::-1][:config.hypotheses] if i not in chosen]
+    return [poses[i] for i in chosen], [i // turns for i in chosen]
 
 
 def estimate_pose(model: ObjectModel, views, crop: np.ndarray, offset, K: np.ndarray, shape: tuple[int, int],
@@ -81,13 +95,14 @@ def estimate_pose(model: ObjectModel, views, crop: np.ndarray, offset, K: np.nda
     if depth is not None:
         tight = Window.around(offset, shape, 0.0)
         points = trim_outliers(observed_points(depth, mask_window(crop, offset, tight), K, tight), model.diameter)
+    order = np.asarray(views)  # descriptor similarity, best first
     candidates, views = screened(model, views, K, offset, points, crop, shape, depth, tolerance, config)
     coarse = time.perf_counter()
     if config.refine and points is not None and len(points):
         candidates += [icp(model, R, t, points) for R, t in candidates]  # the coarse poses stay candidates
         views += views
     scores = [verify(model, R, t, K, window, mask, depth_window, tolerance).score for R, t in candidates]
-    best = int(np.argmax(scores))
+    best = choose(scores, [R for R, _ in candidates], model, order, K, offset)
     R, t = candidates[best]
     if config.refine and points is None:
         search = Window.around(offset, shape, config.margin, config.search_samples)

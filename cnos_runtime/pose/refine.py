@@ -85,6 +85,15 @@ def icp(model: ObjectModel, R: np.ndarray, t: np.ndarray, points: np.ndarray, it
     return R_new, -R_new @ camera_to_model[:3, 3]
 
 
+def quick_icp(model: ObjectModel, poses: list, points: np.ndarray, count: int = 150, iterations: int = 8,
+              distance: float = 0.15) -> list:
+    """Each pose after a short ICP (`count` of the points, evenly chosen; `iterations` at one correspondence
+    distance, a fraction of the diameter): cheap enough for every template's coarse pose, so that the poses
+    are compared where they converge rather than where the templates' 30-degree grid left them."""
+    sparse = points[np.linspace(0, len(points) - 1, min(count, len(points))).astype(int)]
+    return [icp(model, R, t, sparse, iterations, (distance,)) for R, t in poses]
+
+
 def verify(model: ObjectModel, R: np.ndarray, t: np.ndarray, K: np.ndarray, window: Window,
            mask_window: np.ndarray, depth_window: np.ndarray | None, tolerance: float) -> Verification:
     """The posed model's visible silhouette over `window` compared with the mask (and depth) sampled there."""

@@ -7,11 +7,11 @@ from helpers.pose_synthetic import SHAPE, K, rotation_angle, scene, synthetic_mo
 
 from cnos_runtime.depth_render import Window
 from cnos_runtime.errors import CnosError
-from cnos_runtime.pose.coarse import ray, rotation_between, template_pose
+from cnos_runtime.pose.coarse import choose, hypotheses, ray, rotation_between, template_pose
 from cnos_runtime.pose.config import MaskRules, PoseConfig
 from cnos_runtime.pose.estimate import estimate_pose
 from cnos_runtime.pose.masks import verified_masks
-from cnos_runtime.pose.models import load_mesh, mask_box
+from cnos_runtime.pose.models import box_size_and_centre, load_mesh, mask_box
 from cnos_runtime.pose.refine import perturbed, rotation_from_vector
 
 
@@ -80,6 +80,46 @@ def test_depth_pose_is_recovered(model, seed):
     assert np.linalg.norm(coarse.t - t0) < 0.15 * t0[2]
 
 
+def test_an_object_turned_in_the_image_plane_is_recovered_with_depth(model):
+    """Turned 90 degrees about the viewing axis from the nearest template: the in-plane turns of the
+    hypotheses find it."""
+    rng = np.random.default_rng(21)
+    R_view, t0 = pose_near_view(model, rng, 11)
+    spin = rotation_from_vector(t0 / np.linalg.norm(t0) * np.pi / 2)
+    R0 = spin @ R_view
+    depth, mask = scene(model, R0, t0)
+    crop, box = crop_of(mask)
+    views = oracle_views(model, R_view)  # the descriptor sees the view, not the turn
+    estimate = estimate_pose(model, views, crop, box, K, SHAPE, depth)
+    assert rotation_angle(estimate.R, R0) < 3.0 and np.linalg.norm(estimate.t - t0) < 3.0
+
+
+def test_hypotheses_turn_about_the_ray_through_the_box_centre(model):
+    box = [150, 90, 210, 170]
+    poses = hypotheses(model, [3, 8], K, box, turns=4)
+    assert len(poses) == 8
+    centre = ray(K, ((box[0] + box[2] - 1) / 2, (box[1] + box[3] - 1) / 2))
+    for view in range(2):
+        first_R, first_t = poses[4 * view]
+        for turn in range(1, 4):
+            spin = rotation_from_vector(centre * np.pi / 2 * turn)
+            np.testing.assert_allclose(poses[4 * view + turn][0], spin @ first_R, atol=1e-9)
+            np.testing.assert_allclose(poses[4 * view + turn][1], spin @ first_t, atol=1e-6)
+
+
+def test_choose_lets_the_descriptor_decide_between_poses_that_verify_alike(model):
+    """Two candidates at the rotations of templates 2 and 9: within the tie the one whose template the
+    descriptor ranks higher wins; a clearly better score wins whatever the ranking."""
+    box = [150, 90, 210, 170]
+    size, centre = box_size_and_centre(box)
+    rotations = [template_pose(model, view, K, size, centre)[0] for view in (2, 9)]
+    prefer_9 = np.array([9, 5, 2] + [v for v in range(len(model.rotations)) if v not in (9, 5, 2)])
+    prefer_2 = np.array([2, 9] + [v for v in range(len(model.rotations)) if v not in (2, 9)])
+    assert choose([0.95, 0.94], rotations, model, prefer_9, K, box) == 1
+    assert choose([0.95, 0.94], rotations, model, prefer_2, K, box) == 0
+    assert choose([0.95, 0.80], rotations, model, prefer_9, K, box) == 0
+
+
 @pytest.mark.parametrize("seed", range(3))
 def test_rgb_pose_is_recovered(model, seed):
     rng = np.random.default_rng(10 + seed)
@@ -145,5 +185,7 @@ def test_bad_model_file_is_named(tmp_path):
 def test_config_is_checked():
     with pytest.raises(CnosError, match="hypotheses"):
         PoseConfig(hypotheses=0)
+    with pytest.raises(CnosError, match="turns"):
+        PoseConfig(turns=0)
     with pytest.raises(CnosError, match="depth_tolerance"):
         PoseConfig(depth_tolerance=2.0)
