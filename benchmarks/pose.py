@@ -76,12 +76,13 @@ def pose_ar(csv: Path, dataset: Path) -> dict:
 
 def pose_rows(stage: PoseStage, detected: list, frames: dict, use_depth: bool) -> tuple[list[PoseRow], dict]:
     """Pose every image's detections; rows for the CSV and the seconds per detection of each step."""
-    rows, steps = [], {"coarse": [], "refine": [], "image_cpu": []}
+    rows, steps = [], {"coarse": [], "refine": [], "image_cpu": [], "image_wall": []}
     for (scene_id, im_id), detections in detected:
         image, depth, K = frames[scene_id, im_id]
-        cpu = time.process_time()
+        cpu, wall = time.process_time(), time.perf_counter()
         stage(image, detections, depth if use_depth else None, K)
         steps["image_cpu"].append(time.process_time() - cpu)
+        steps["image_wall"].append(time.perf_counter() - wall)
         seconds = detections.seconds + detections.timings["pose"]
         for index, estimate in enumerate(detections.poses):
             steps["coarse"].append(estimate.seconds - estimate.refine_seconds)
@@ -101,17 +102,24 @@ def mean(values) -> float:
     return float(np.mean(values)) if len(values) else float("nan")
 
 
+def cpu_share(steps: dict) -> float:
+    """CPU seconds per wall second of the pose stage (below 1 when other jobs share the cores): turns the
+    refinement's wall seconds (timed inside the stage) into CPU seconds."""
+    return sum(steps["image_cpu"]) / max(sum(steps["image_wall"]), 1e-9)
+
+
 def print_table(title: str, rows: list[tuple]) -> None:
     print(f"\n{title}")
     print("| data | proposals | input | refine | AR | AR_VSD | AR_MSSD | AR_MSPD | detections | coarse s/det "
-          "| refine s/det | pose CPU s/image | load |")
-    print("|" + " --- |" * 13)
+          "| refine s/det | refine CPU s/det | pose CPU s/det | pose CPU s/image | load |")
+    print("|" + " --- |" * 15)
     figure = lambda value: "-" if value is None else f"{value:.3f}"  # noqa: E731
     for data, proposer, mode, refine, ar, count, steps, load in rows:
         print(f"| {data} | {proposer} | {mode} | {'yes' if refine else 'no'} | {figure(ar['AR'])} | "
               f"{figure(ar['AR_VSD'])} | {figure(ar['AR_MSSD'])} | {figure(ar['AR_MSPD'])} | {count} | "
-              f"{mean(steps['coarse']):.3f} | {mean(steps['refine']):.3f} | {mean(steps['image_cpu']):.2f} | "
-              f"{load:.2f} |", flush=True)
+              f"{mean(steps['coarse']):.3f} | {mean(steps['refine']):.3f} | "
+              f"{mean(steps['refine']) * cpu_share(steps):.3f} | {sum(steps['image_cpu']) / max(count, 1):.3f} | "
+              f"{mean(steps['image_cpu']):.2f} | {load:.2f} |", flush=True)
 
 
 def scenes_table(work: Path, args) -> None:
@@ -149,8 +157,9 @@ def scenes_table(work: Path, args) -> None:
                     rows.append((scene, proposer_name, mode, refine, ar, len(pose), steps, os.getloadavg()[0]))
                     print(f"  {scene} {proposer_name} {mode} refine={refine}: AR {ar['AR']:.3f}", flush=True)
     print_table(f"pose AR on the rendered scenes ({args.images} images each, {args.views}-view templates, "
-                "efficientnet_lite0, sam6d scoring); seconds per detection (wall), pose CPU s per image, "
-                "1-min load average (shared machine)", rows)
+                "efficientnet_lite0, sam6d scoring); seconds per detection (wall; refine CPU = refine wall x the "
+                "stage's CPU / wall), pose CPU s per detection and per image, 1-min load average (shared machine)",
+                rows)
 
 
 def lmo_table(work: Path, args) -> None:

@@ -25,7 +25,7 @@ class PoseConfig:
     verify_samples: int = 4096
     screen_samples: int = 1024
     turns: int = 4
-    screen_keep: int = 16
+    screen_keep: int = 64
     search_samples: int = 1600
     search_evaluations: int = 160
     verify: bool = False
