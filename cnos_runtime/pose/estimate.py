@@ -55,7 +55,7 @@ def screened(model: ObjectModel, views, K, offset, points, crop, shape, depth, t
     pixels; kept are the `hypotheses` best templates by descriptor similarity (`views`, best first) and the
     `hypotheses` that verify best. With depth and refinement, every coarse pose is also turned in the image
     plane (`turns`), and the `screen_keep` best-verifying ones are moved by a short ICP (`refine.quick_icp`)
-    and verified again, so that they are compared where they converge."""
+    and verified again: the `hypotheses` best of those, where they converge, are kept too."""
     icp_first = config.refine and points is not None and len(points) > 0
     turns = config.turns if icp_first else 1
     poses = hypotheses(model, range(len(model.rotations)), K, offset, points, turns)
@@ -68,15 +68,16 @@ def screened(model: ObjectModel, views, K, offset, points, crop, shape, depth, t
 
     scores = scores_of(poses)
     chosen = [int(view) * turns for view in views[:config.hypotheses]]  # as the templates show them
-    if icp_first:
+    best = [int(i) for i in np.argsort(scores)[::-1][:config.hypotheses] if i not in chosen]
+    kept = [poses[i] for i in chosen + best]
+    if icp_first:  # also the best where they converge
         pool = chosen + [int(i) for i in np.argsort(scores)[::-1][:config.screen_keep] if i not in chosen]
         moved = quick_icp(model, [poses[i] for i in pool], points)
-        for index, pose in zip(pool, moved, strict=True):
-            poses[index] = pose
-        scores = np.full(len(poses), -1.0)
-        scores[pool] = scores_of(moved)
-    chosen += [int(i) for i in np.argsort(scores)[::-1][:config.hypotheses] if i not in chosen]
-    return [poses[i] for i in chosen], [i // turns for i in chosen]
+        after = scores_of(moved)
+        converged = [j for j in np.argsort(after)[::-1][:config.hypotheses].tolist() if pool[j] not in best]
+        kept += [moved[j] for j in converged]
+        best += [pool[j] for j in converged]
+    return kept, [i // turns for i in chosen + best]
 
 
 def estimate_pose(model: ObjectModel, views, crop: np.ndarray, offset, K: np.ndarray, shape: tuple[int, int],
