@@ -1,16 +1,19 @@
 """`learned` proposals: a class-agnostic instance segmenter trained by this project on its own PBR renders.
 
 The network (`learned_net.ProposerNet`, EfficientNet-Lite0 + a light decoder) predicts per pixel whether it
-belongs to an object and its normalised distance to the object's border (1 at the centre). Instances are cut
-deep-watershed style: at each interior level, the connected components above it seed a watershed of the
-distance map inside the foreground; every region at every level is a candidate (a hierarchy, as SAM's
-automatic generator gives several granularities), de-duplicated by mask IoU. A candidate's score is its mean
-foreground probability times its peak interior distance. The weights ship with the package
+belongs to an object and its normalised distance to the object's border (1 at the centre); it runs on the
+image at a few widths (objects of any size meet the training renders' scale at one of them). Instances are
+cut deep-watershed style: at each interior level, the connected components above it seed a watershed of the
+distance map inside the foreground; every region at every level and scale is a candidate (a hierarchy, as
+SAM's automatic generator gives several granularities), and so is the union of two nearby regions of similar
+colour (an object cut in two by its texture or by an occluder). Candidates are de-duplicated by mask IoU.
+A region's score is its mean foreground probability times its peak interior distance. The weights ship with the package
 (`proposals/weights/`, sha256 in `weights.SHIPPED`); nothing is downloaded.
 """
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -32,24 +35,38 @@ MULTIPLE = 32  # the network's total stride: inputs are padded to a multiple of 
 
 @dataclass(frozen=True)
 class LearnedConfig:
-    """The learned proposer's decoding.
+    """The learned proposer's inference and decoding.
 
-    input_width: the image is resized to this width first (the training renders' scale matches 640 px).
+    widths: the network runs on the image resized to each of these widths (objects show at the training
+        renders' sizes at one of them); its maps are brought to the largest one's output size and decoded
+        together.
     foreground: probability above which a pixel belongs to some object.
     levels: interior-distance thresholds whose components seed one watershed each.
+    merge_levels: at these levels, the union of two regions within `merge_gap` output pixels of each other
+        whose colour histograms (Lab, 8 bins a channel) intersect at least `merge_colour` is a candidate too
+        (an object cut in two by its texture or by an occluder), scored `merge_penalty` times the lower score.
     min_area_fraction / max_area_fraction: candidates outside these fractions of the image are dropped.
     dedupe_iou: a candidate whose mask IoU with a better one reaches this is dropped.
     threads: torch CPU threads for the network (1 is fastest on a loaded machine).
     """
 
-    input_width: int = 640
+    widths: tuple[int, ...] = (320, 480, 640)
     foreground: float = 0.5
     levels: tuple[float, ...] = (0.1, 0.25, 0.4, 0.55, 0.7)
+    merge_levels: tuple[float, ...] = (0.1, 0.25, 0.4)
+    merge_gap: int = 8
+    merge_colour: float = 0.5
+    merge_penalty: float = 0.9
     min_area_fraction: float = 4e-4
     max_area_fraction: float = 0.5
     max_proposals: int = 200
-    dedupe_iou: float = 0.85
+    dedupe_iou: float = 0.75
     threads: int = 1
+
+    def __post_init__(self):
+        if not self.widths or min(self.widths) < MULTIPLE or self.max_proposals < 1 or self.merge_gap < 0:
+            raise CnosError(f"LearnedConfig: widths >= {MULTIPLE} (at least one), max_proposals >= 1 and "
+                            f"merge_gap >= 0, got {self.widths}, {self.max_proposals}, {self.merge_gap}")
 
 
 def load_proposer_net(weights: str | Path | None = None) -> tuple[ProposerNet, str]:
@@ -75,8 +92,9 @@ def load_proposer_net(weights: str | Path | None = None) -> tuple[ProposerNet, s
     return net.eval(), digest
 
 
-def predict(net: ProposerNet, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Foreground and interior-distance probabilities [h, w] at half the image's resolution (uint8 RGB in)."""
+def predict(net: ProposerNet, image: np.ndarray, size: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Foreground and interior-distance probabilities [h, w] at half the image's resolution, or at `size`
+    (h, w) (uint8 RGB in)."""
     import torch
     import torch.nn.functional as F
 
@@ -88,61 +106,128 @@ def predict(net: ProposerNet, image: np.ndarray) -> tuple[np.ndarray, np.ndarray
     with torch.inference_mode():
         logits = net(x)
         logits = F.interpolate(logits, scale_factor=2, mode="bilinear", align_corners=False)
-    probabilities = torch.sigmoid(logits[0, :, :(height + 1) // 2, :(width + 1) // 2]).cpu().numpy()
+        logits = logits[:, :, :(height + 1) // 2, :(width + 1) // 2]
+        if size is not None and tuple(logits.shape[-2:]) != tuple(size):
+            logits = F.interpolate(logits, size=size, mode="bilinear", align_corners=False)
+    probabilities = torch.sigmoid(logits[0]).cpu().numpy()
     return probabilities[0], probabilities[1]
 
 
-def decode(foreground: np.ndarray, interior: np.ndarray, config: LearnedConfig) -> tuple[list[np.ndarray], list[float]]:
-    """Candidate masks (bool, the maps' size) and scores from the two probability maps, best first."""
+@dataclass
+class Region:
+    """A candidate mask kept as its crop: `crop` bool at rows `top`.., columns `left`.."""
+
+    score: float
+    top: int
+    left: int
+    crop: np.ndarray
+
+    def __post_init__(self):
+        self.area = int(self.crop.sum())
+        self.bottom, self.right = self.top + self.crop.shape[0], self.left + self.crop.shape[1]
+
+    def overlap(self, other: Region) -> int:
+        top, bottom = max(self.top, other.top), min(self.bottom, other.bottom)
+        left, right = max(self.left, other.left), min(self.right, other.right)
+        if top >= bottom or left >= right:
+            return 0
+        return int((self.crop[top - self.top:bottom - self.top, left - self.left:right - self.left]
+                    & other.crop[top - other.top:bottom - other.top, left - other.left:right - other.left]).sum())
+
+    def iou(self, other: Region) -> float:
+        intersection = self.overlap(other)
+        return intersection / (self.area + other.area - intersection) if intersection else 0.0
+
+    def union(self, other: Region, score: float) -> Region:
+        top, left = min(self.top, other.top), min(self.left, other.left)
+        crop = np.zeros((max(self.bottom, other.bottom) - top, max(self.right, other.right) - left), bool)
+        for part in (self, other):
+            crop[part.top - top:part.bottom - top, part.left - left:part.right - left] |= part.crop
+        return Region(score, top, left, crop)
+
+    def full(self, shape: tuple[int, ...]) -> np.ndarray:
+        mask = np.zeros(shape, bool)
+        mask[self.top:self.bottom, self.left:self.right] = self.crop
+        return mask
+
+
+def _level_regions(foreground: np.ndarray, interior: np.ndarray, inside: np.ndarray, level: float,
+                   area_range: tuple[float, float]) -> list[Region]:
+    """The watershed regions of the interior map seeded by its components above `level` (at level 0: the
+    foreground's components)."""
     from scipy import ndimage
     from skimage.segmentation import watershed
 
-    inside = foreground > config.foreground
-    area = foreground.size
-    min_area, max_area = config.min_area_fraction * area, config.max_area_fraction * area
-    candidates: list[tuple[float, np.ndarray]] = []
-    for level in (0.0, *config.levels):
-        markers, count = ndimage.label(inside & (interior > level))
-        if count == 0:
-            continue
-        regions = markers if level == 0.0 else watershed(-interior, markers, mask=inside)
-        slices = ndimage.find_objects(regions)
-        for label, region_slice in enumerate(slices, start=1):
-            if region_slice is None:
-                continue
-            crop = regions[region_slice] == label
-            pixels = int(crop.sum())
-            if not min_area <= pixels <= max_area:
-                continue
-            mask = np.zeros_like(inside)
-            mask[region_slice] = crop
-            score = float(foreground[mask].mean() * interior[mask].max())
-            candidates.append((score, mask))
-    candidates.sort(key=lambda item: -item[0])
-    kept_masks: list[np.ndarray] = []
-    kept_scores: list[float] = []
-    kept_boxes: list[tuple[int, int, int, int]] = []
-    for score, mask in candidates:
-        rows, cols = np.nonzero(mask.any(axis=1))[0], np.nonzero(mask.any(axis=0))[0]
-        box = (rows[0], rows[-1] + 1, cols[0], cols[-1] + 1)
-        if any(_mask_iou(mask, box, other, other_box) >= config.dedupe_iou
-               for other, other_box in zip(kept_masks, kept_boxes, strict=True)):
-            continue
-        kept_masks.append(mask)
-        kept_scores.append(score)
-        kept_boxes.append(box)
-        if len(kept_masks) == config.max_proposals:
-            break
-    return kept_masks, kept_scores
+    markers, count = ndimage.label(inside & (interior > level))
+    if count == 0:
+        return []
+    labels = markers if level == 0.0 else watershed(-interior, markers, mask=inside)
+    regions = []
+    for label, (rows, cols) in enumerate(ndimage.find_objects(labels), start=1):
+        crop = labels[rows, cols] == label
+        pixels = int(crop.sum())
+        if area_range[0] <= pixels <= area_range[1]:
+            score = float(foreground[rows, cols][crop].mean() * interior[rows, cols][crop].max())
+            regions.append(Region(score, rows.start, cols.start, crop))
+    return regions
 
 
-def _mask_iou(a: np.ndarray, box_a, b: np.ndarray, box_b) -> float:
-    y1, y2 = max(box_a[0], box_b[0]), min(box_a[1], box_b[1])
-    x1, x2 = max(box_a[2], box_b[2]), min(box_a[3], box_b[3])
-    if y1 >= y2 or x1 >= x2:
-        return 0.0
-    intersection = int((a[y1:y2, x1:x2] & b[y1:y2, x1:x2]).sum())
-    return intersection / (int(a.sum()) + int(b.sum()) - intersection)
+def _colour_histogram(lab: np.ndarray, region: Region, bins: int = 8) -> np.ndarray:
+    pixels = lab[region.top:region.bottom, region.left:region.right][region.crop].astype(np.int64) * bins // 256
+    histogram = np.concatenate([np.bincount(pixels[:, c], minlength=bins) for c in range(3)]).astype(np.float64)
+    return histogram / histogram.sum()
+
+
+def _merges(regions: list[Region], lab: np.ndarray, config: LearnedConfig, max_area: float) -> list[Region]:
+    """Unions of region pairs within `merge_gap` pixels of each other and of similar colour."""
+    import cv2
+
+    gap = config.merge_gap
+    kernel = np.ones((2 * gap + 1, 2 * gap + 1), np.uint8)
+    histograms = [_colour_histogram(lab, region) for region in regions]
+    grown = [Region(0.0, r.top - gap, r.left - gap, cv2.dilate(np.pad(r.crop, gap).astype(np.uint8), kernel) > 0)
+             for r in regions]
+    merged = []
+    for i, j in itertools.combinations(range(len(regions)), 2):
+        a, b = regions[i], regions[j]
+        if (a.area + b.area <= max_area and np.minimum(histograms[i], histograms[j]).sum() >= config.merge_colour
+                and grown[i].overlap(b)):
+            merged.append(a.union(b, config.merge_penalty * min(a.score, b.score)))
+    return merged
+
+
+def decode(maps: list[tuple[np.ndarray, np.ndarray]], image: np.ndarray, config: LearnedConfig) -> list[Region]:
+    """Candidate regions, best first, from (foreground, interior) probability maps of one size (one pair per
+    scale) and the image (any size; its colours decide the merges)."""
+    import cv2
+
+    shape = maps[0][0].shape
+    area = shape[0] * shape[1]
+    area_range = (config.min_area_fraction * area, config.max_area_fraction * area)
+    lab = cv2.cvtColor(cv2.resize(image, (shape[1], shape[0]), interpolation=cv2.INTER_AREA), cv2.COLOR_RGB2LAB)
+    candidates: list[Region] = []
+    for foreground, interior in maps:
+        inside = foreground > config.foreground
+        for level in (0.0, *config.levels):
+            regions = _level_regions(foreground, interior, inside, level, area_range)
+            candidates += regions
+            if level in config.merge_levels:
+                candidates += _merges(regions, lab, config, area_range[1])
+    candidates.sort(key=lambda region: -region.score)
+    kept: list[Region] = []
+    boxes = np.zeros((config.max_proposals, 5))  # top, bottom, left, right, area of the kept regions
+    for candidate in candidates:
+        k = boxes[:len(kept)]
+        # mask IoU can reach dedupe_iou only where the boxes meet and the areas are within that ratio
+        near = np.nonzero((k[:, 0] < candidate.bottom) & (k[:, 1] > candidate.top) & (k[:, 2] < candidate.right)
+                          & (k[:, 3] > candidate.left) & (k[:, 4] >= config.dedupe_iou * candidate.area)
+                          & (candidate.area >= config.dedupe_iou * k[:, 4]))[0]
+        if all(candidate.iou(kept[index]) < config.dedupe_iou for index in near):
+            boxes[len(kept)] = candidate.top, candidate.bottom, candidate.left, candidate.right, candidate.area
+            kept.append(candidate)
+            if len(kept) == config.max_proposals:
+                break
+    return kept
 
 
 class LearnedProposer:
@@ -158,17 +243,19 @@ class LearnedProposer:
 
         check_image(image)
         size = image.shape[:2]
-        resized = resize_to_width(image, self.config.input_width)
+        resized = [resize_to_width(image, width) for width in sorted(self.config.widths)]
+        shape = ((resized[-1].shape[0] + 1) // 2, (resized[-1].shape[1] + 1) // 2)
         threads = torch.get_num_threads()
-        torch.set_num_threads(self.config.threads)
+        torch.set_num_threads(self.config.threads)  # also for the masks' upsampling (small torch ops)
         try:
-            foreground, interior = predict(self.net, resized)
+            maps = [predict(self.net, scaled, shape) for scaled in resized]
+            regions = decode(maps, resized[-1], self.config)
+            if not regions:
+                return Proposals.empty(size)
+            masks = torch.from_numpy(np.stack([region.full(shape) for region in regions]))
+            return Proposals.from_small_masks(masks, torch.tensor([region.score for region in regions]), size)
         finally:
             torch.set_num_threads(threads)
-        masks, scores = decode(foreground, interior, self.config)
-        if not masks:
-            return Proposals.empty(size)
-        return Proposals.from_small_masks(torch.from_numpy(np.stack(masks)), torch.tensor(scores), size)
 
 
 def build_learned_proposer(weights=None, device: str = "cpu", config: LearnedConfig | None = None) -> Proposer:

@@ -175,13 +175,13 @@ def validate(net: ProposerNet, records: list, limit: int) -> dict:
     for rgb_file, _, masks in records[:limit]:
         image = load_labelled(rgb_file, masks)
         foreground, interior = predict(net, image.rgb)
-        proposals, proposal_scores = decode(foreground, interior, config)
+        regions = decode([(foreground, interior)], image.rgb, config)
         small = image.labels[::2, ::2][:foreground.shape[0], :foreground.shape[1]]
         ids = [k for k in np.unique(small) if k > 0]
         gt = np.stack([small == k for k in ids]) if ids else np.zeros((0, *small.shape), bool)
-        predicted = np.stack(proposals) if proposals else np.zeros((0, *small.shape), bool)
+        predicted = np.stack([r.full(small.shape) for r in regions]) if regions else np.zeros((0, *small.shape), bool)
         ious.append(mask_iou(predicted, gt))
-        scores.append(np.array(proposal_scores))
+        scores.append(np.array([r.score for r in regions]))
     found = sum(int((iou.max(axis=0) >= 0.5).sum()) for iou in ious if iou.size)
     total = sum(iou.shape[1] for iou in ious)
     return {"val_ap50": average_precision(ious, scores, 0.5), "val_ap75": average_precision(ious, scores, 0.75),

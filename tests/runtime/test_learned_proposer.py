@@ -3,6 +3,7 @@
 import json
 import shutil
 import time
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -57,7 +58,7 @@ def test_tampered_shipped_weights_are_refused(tmp_path, monkeypatch):
 
 
 def test_inference_gives_valid_proposals_in_time():
-    proposer = build_proposer("learned", config=LearnedConfig(input_width=320))
+    proposer = build_proposer("learned", config=LearnedConfig(widths=(160, 320)))
     image, _ = shapes_image(3, (240, 320))
     proposer(image)  # warm-up
     start = time.process_time()
@@ -71,16 +72,72 @@ def test_inference_gives_valid_proposals_in_time():
     assert (proposals.regions.areas() > 0).all()
 
 
+def masks_of(regions, shape):
+    return [region.full(shape) for region in regions]
+
+
+def mask_ious(masks, target):
+    return [float((m & target).sum() / (m | target).sum()) for m in masks]
+
+
 def test_decode_separates_touching_objects_from_ideal_maps():
     labels = np.zeros((60, 90), np.uint8)
     labels[10:40, 10:40] = 1
     labels[10:40, 40:75] = 2  # touching the first
     foreground = (labels > 0).astype(np.float32)
-    masks, scores = decode(foreground, interior_distance(labels), LearnedConfig(min_area_fraction=0.01))
-    ious = [max(float((m & (labels == k)).sum() / (m | (labels == k)).sum()) for m in masks) for k in (1, 2)]
-    assert min(ious) > 0.9, ious
-    assert any(float((m & (labels > 0)).sum() / (m | (labels > 0)).sum()) > 0.95 for m in masks)  # and both
+    image = np.full((60, 90, 3), 128, np.uint8)
+    regions = decode([(foreground, interior_distance(labels))], image, LearnedConfig(min_area_fraction=0.01))
+    masks = masks_of(regions, labels.shape)
+    assert min(max(mask_ious(masks, labels == k)) for k in (1, 2)) > 0.9
+    assert max(mask_ious(masks, labels > 0)) > 0.95  # and both
+    scores = [region.score for region in regions]
     assert scores == sorted(scores, reverse=True)
+
+
+def test_decode_joins_an_object_cut_by_an_occluder_and_only_of_one_colour():
+    """A red bar behind a grey pole shows as two pieces: their union is a candidate; a blue piece beside it
+    (as near, other colour) is joined with neither."""
+    labels = np.zeros((60, 120), np.uint8)
+    labels[20:40, 10:40], labels[20:40, 48:78] = 1, 2  # the bar's two visible pieces
+    labels[:, 40:48] = 3  # the pole
+    labels[20:40, 84:100] = 4  # a blue box as near to the bar
+    image = np.zeros((60, 120, 3), np.uint8)
+    image[labels == 1] = image[labels == 2] = (200, 30, 30)
+    image[labels == 3] = (128, 128, 128)
+    image[labels == 4] = (30, 30, 200)
+    foreground = (labels > 0).astype(np.float32)
+    interior = interior_distance(labels)
+    bar = (labels == 1) | (labels == 2)
+    config = LearnedConfig(min_area_fraction=0.01, merge_gap=12)
+    masks = masks_of(decode([(foreground, interior)], image, config), labels.shape)
+    assert max(mask_ious(masks, bar)) > 0.95
+    assert max(mask_ious(masks, (labels == 2) | (labels == 4))) < 0.9
+    unmerged = masks_of(decode([(foreground, interior)], image, replace(config, merge_levels=())), labels.shape)
+    assert max(mask_ious(unmerged, bar)) < 0.9
+
+
+def test_decode_pools_scales_and_dedupes():
+    """Two scales' identical maps give each region once; a second scale's extra object is added."""
+    labels = np.zeros((60, 90), np.uint8)
+    labels[10:40, 10:40] = 1
+    other = labels.copy()
+    other[45:58, 60:85] = 2
+    image = np.full((60, 90, 3), 128, np.uint8)
+    maps = [((lab > 0).astype(np.float32), interior_distance(lab)) for lab in (labels, labels, other)]
+    config = LearnedConfig(min_area_fraction=0.01)
+    one = masks_of(decode(maps[:1], image, config), labels.shape)
+    two = masks_of(decode(maps[:2], image, config), labels.shape)
+    three = masks_of(decode([maps[0], maps[2]], image, config), labels.shape)
+    assert len(one) == len(two) and max(mask_ious(three, other == 2)) > 0.9
+    ious = np.array([[float((a & b).sum() / (a | b).sum()) for b in three] for a in three])
+    assert (ious[~np.eye(len(three), dtype=bool)] < config.dedupe_iou).all()
+
+
+def test_config_is_checked():
+    with pytest.raises(CnosError, match="widths"):
+        LearnedConfig(widths=())
+    with pytest.raises(CnosError, match="widths"):
+        LearnedConfig(widths=(8, 640))
 
 
 def test_targets_are_fractions_per_cell():
