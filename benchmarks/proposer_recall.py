@@ -6,8 +6,8 @@
   positives, so it is a lower bound).
 - `photos`: the two real photos with a published mask (lm_example: SAM-6D's obj-5 mask; cnos_demo: CNOS's
   bottle mask): the best mask IoU of any proposal with it.
-- `rendered`: BOP datasets rendered here (`--rendered DIR ...`, e.g. scenes/heldout.toml and
-  scenes/cluttered.toml): box and mask recall at IoU 0.5 of the instances at least 10 % visible.
+- `rendered`: BOP datasets rendered here (`--rendered DIR ...`, e.g. scenes/tabletop.toml, heldout.toml and
+  cluttered.toml): box and mask recall at IoU 0.5 of the instances at least 10 % visible.
 
 Each line gives proposals per image and the median seconds per image (wall and CPU) with the load average;
 the machine may be shared. Usage:
