@@ -12,8 +12,8 @@
 
 Rendered scenes, packs and banks are cached in WORK (default `.bench/` in the repository, git-ignored).
 Usage: python benchmarks/accuracy.py [--work DIR] [--tables ablation,scoring,real] [--scenes heldout,cluttered]
-       [--proposers gt,classical,rgbd,rgbd+classical] [--images 12] [--views 42] [--sam2 MODEL]
-       [--descriptors efficientnet_lite0,dinov2_vits14] [--verify]
+       [--proposers gt,classical,rgbd,rgbd+classical] [--scorings cnos,sam6d,sam6d+] [--images 12] [--views 42]
+       [--sam2 MODEL] [--descriptors efficientnet_lite0,dinov2_vits14] [--verify]
 `dinov2_vits14` runs with random weights (no download here): it is a control that shows what the trained
 descriptor contributes, not DINOv2's accuracy. `--sam2 MODEL` adds SAM 2 proposals, also with random weights:
 its row checks the plumbing and gives the time, its AP says nothing about SAM 2.
@@ -233,7 +233,7 @@ def scoring_rows(work: Path, scene: str, bank, descriptor, args, pose_models=Non
             proposed[scene_id, im_id] = proposer(image, depth=depth, K=K, scene_id=scene_id, image_id=im_id)
             walls.append(time.perf_counter() - wall)
             cpus.append(time.process_time() - cpu)
-        for scoring in SCORERS:
+        for scoring in args.scorings:
             segmenter = Segmenter(bank, Replay(proposed), descriptor, segmenter_config(scoring))
             method = f"bench-{proposer_name.replace('+', 'plus')}{scoring}"
             ap, stages, stage_cpus = segmentation_ap(segmenter, frames, layout,
@@ -331,6 +331,7 @@ def main() -> int:
     parser.add_argument("--tables", default=",".join(TABLES), help=f"comma-separated, of {', '.join(TABLES)}")
     parser.add_argument("--scenes", default=",".join(SCENES), help="scenes of the scoring table")
     parser.add_argument("--proposers", default=",".join(SCORED_PROPOSERS), help="proposers of the scoring table")
+    parser.add_argument("--scorings", default=",".join(SCORERS), help="scorings of the scoring table")
     parser.add_argument("--images", type=int, default=12)
     parser.add_argument("--views", type=int, default=42)
     parser.add_argument("--samples", type=int, default=32)
@@ -342,13 +343,14 @@ def main() -> int:
                         help="the ablation table also gets SAM 2 proposals (random weights)")
     args = parser.parse_args()
     args.scenes, args.proposers = args.scenes.split(","), args.proposers.split(",")
+    args.scorings = args.scorings.split(",")
     args.descriptors = args.descriptors.split(",")
     tables = args.tables.split(",")
     unknown = (sorted(set(tables) - set(TABLES)) + sorted(set(args.scenes) - set(SCENES))
-               + sorted(set(args.proposers) - set(SCORED_PROPOSERS))
+               + sorted(set(args.proposers) - set(SCORED_PROPOSERS)) + sorted(set(args.scorings) - set(SCORERS))
                + sorted(set(args.descriptors) - {name.split()[0] for name in DESCRIPTORS}))
     if unknown:
-        parser.error(f"unknown table, scene, proposer or descriptor: {', '.join(unknown)}")
+        parser.error(f"unknown table, scene, proposer, scoring or descriptor: {', '.join(unknown)}")
     args.work.mkdir(parents=True, exist_ok=True)
     print(f"work folder {args.work}, load average {os.getloadavg()[0]:.2f}")
     for name in tables:
