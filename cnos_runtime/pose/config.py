@@ -42,7 +42,9 @@ class MaskRules:
     """How `PoseConfig.verify` uses a pose (see `pose.masks`): accept_fit / accept_agreement: the fit of
     silhouette and mask and the depth agreement from which the silhouette replaces the mask; split_share /
     split_pixels: the part of the mask the silhouette leaves that is posed again as another instance;
-    max_splits: how often; floor: score x (floor + (1 - floor) x pose score)."""
+    max_splits: how often; floor: score x (floor + (1 - floor) x the silhouette's IoU with the mask x its depth
+    agreement); duplicate_iou: the mask IoU from which a fixed mask of an object that a better one of the same
+    object overlaps is dropped (two proposals of one instance grow into the same silhouette)."""
 
     accept_fit: float = 0.7
     accept_agreement: float = 0.6
@@ -50,3 +52,4 @@ class MaskRules:
     split_pixels: int = 64
     max_splits: int = 2
     floor: float = 0.5
+    duplicate_iou: float = 0.5

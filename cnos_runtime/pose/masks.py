@@ -29,6 +29,29 @@ def accepted(estimate: PoseEstimate, rules: MaskRules) -> bool:
     return (check.coverage + check.precision) / 2 >= rules.accept_fit and check.agreement >= rules.accept_agreement
 
 
+def weight(estimate: PoseEstimate, rules: MaskRules) -> float:
+    """The factor on a detection's score from how well its pose explains the proposal: floor + (1 - floor) x the
+    IoU of the visible silhouette with the proposal's mask x the share of visible pixels whose depth agrees. A
+    small patch (of the table, of another object) that a posed model covers, but that is only a sliver of it,
+    gets a low IoU and is down-weighted, however well the model agrees with the depth around it."""
+    check = estimate.verification
+    return rules.floor + (1 - rules.floor) * check.iou * check.agreement
+
+
+def duplicates(regions: MaskRegions, obj_ids: torch.Tensor, threshold: float) -> torch.Tensor:
+    """Bool [N]: the masks (best first) whose IoU with a better kept mask of the same object is >= threshold."""
+    dropped = torch.zeros(len(regions), dtype=torch.bool)
+    for index in range(len(regions)):
+        if dropped[index]:
+            continue
+        later = torch.arange(len(regions)) > index
+        same = later & (obj_ids == obj_ids[index]) & ~dropped
+        if same.any():
+            ious = regions.select(same).ious(regions.full(index))
+            dropped[torch.nonzero(same).flatten()[ious >= threshold]] = True
+    return dropped
+
+
 def silhouette_region(estimate: PoseEstimate) -> tuple[torch.Tensor, list[int]] | None:
     """The visible silhouette as (crop, xyxy offset) in the image, None when empty."""
     window, silhouette = estimate.verification.window, estimate.verification.silhouette
@@ -80,7 +103,7 @@ def verified_masks(crop: np.ndarray, offset, estimate: PoseEstimate, pose_again,
     outputs = []
     for _ in range(rules.max_splits + 1):
         region = silhouette_region(estimate) if accepted(estimate, rules) else None
-        factor = rules.floor + (1 - rules.floor) * estimate.score
+        factor = weight(estimate, rules)
         if region is None:
             outputs.append(VerifiedMask(torch.from_numpy(np.ascontiguousarray(crop)), list(offset), factor,
                                         estimate))

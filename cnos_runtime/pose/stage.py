@@ -17,7 +17,7 @@ from ..errors import CnosError
 from ..preprocess import crop_regions, proposal_image
 from .config import MaskRules, PoseConfig
 from .estimate import PoseEstimate, estimate_pose
-from .masks import regions_of, verified_masks
+from .masks import duplicates, regions_of, verified_masks
 from .models import ObjectModel, load_models
 
 
@@ -79,7 +79,8 @@ class PoseStage:
         return detections
 
     def _verified(self, detections, estimates: list[PoseEstimate], orders, shape, depth, K):
-        """Detections whose masks and scores the poses verified (split proposals add detections)."""
+        """Detections whose masks and scores the poses verified (split proposals add detections), best first,
+        without the duplicates the fixed masks make (`masks.duplicates`)."""
         from ..segmenter import Detections
 
         outputs, sources = [], []
@@ -98,6 +99,8 @@ class PoseStage:
         scores = detections.scores[source] * torch.tensor([out.factor for out in outputs], dtype=torch.float32)
         order = torch.argsort(scores, descending=True, stable=True)
         regions = regions_of([outputs[i] for i in order.tolist()], detections.regions.size)
+        keep = ~duplicates(regions, detections.obj_ids[source[order]], self.rules.duplicate_iou)
+        order, regions = order[keep], regions.select(keep)
         formulas = None if detections.formulas is None else [detections.formulas[i] for i in source[order].tolist()]
         verified = Detections(regions, regions.offsets.to(detections.boxes.dtype), detections.obj_ids[source[order]],
                               scores[order], dict(detections.timings), formulas)

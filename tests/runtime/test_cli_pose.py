@@ -99,7 +99,9 @@ def test_missing_or_bad_pack_model_is_one_line_error(rgbd, damage, message, caps
 
 
 def test_verify_splits_a_merged_detection_and_grows_a_partial_one(bank_file, truth):
-    """The Python API: a Segmenter's Detections through PoseStage(verify=True)."""
+    """The Python API: a Segmenter's Detections through PoseStage(verify=True). A merged proposal of two instances
+    splits into both; a partial proposal of one of them grows to its whole silhouette, a duplicate of the split's
+    instance, and is suppressed: one detection per instance is left."""
     import torch
 
     from cnos_runtime.bank import load_bank
@@ -124,10 +126,10 @@ def test_verify_splits_a_merged_detection_and_grows_a_partial_one(bank_file, tru
     bank = load_bank(bank_file)
     stage = PoseStage.for_bank(bank, build_descriptor("efficientnet_lite0"), PoseConfig(verify=True))
     verified = stage(image, detections, depth, K)
-    assert len(verified) == 3 and len(verified.poses) == 3 and verified.timings["pose"] > 0
+    assert len(verified) == 2 and len(verified.poses) == 2 and verified.timings["pose"] > 0
     found = sorted(float(pose.t[0]) for pose in verified.poses)
-    np.testing.assert_allclose(found, sorted([t[0], t[0], other[0]]), atol=5.0)
-    for index in range(3):  # every mask is now one instance's visible silhouette
+    np.testing.assert_allclose(found, sorted([t[0], other[0]]), atol=5.0)
+    for index in range(2):  # every mask is now one instance's visible silhouette
         mask = verified.regions.full(index).numpy()
         truth_mask = mask0 if abs(verified.poses[index].t[0] - t[0]) < 5 else mask1 & ~(mask0 & (depth0 < depth1))
         assert (mask & truth_mask).sum() / (mask | truth_mask).sum() > 0.85

@@ -1,17 +1,20 @@
 """The pose stage on a synthetic asymmetric mesh: rendering, coarse poses, ICP and the silhouette search recover
 a known pose from its rendered depth and mask; verification fixes partial and merged masks."""
 
+import dataclasses
+
 import numpy as np
 import pytest
+import torch
 from helpers.pose_synthetic import SHAPE, K, rotation_angle, scene, synthetic_model
 
 from cnos_runtime.errors import CnosError
 from cnos_runtime.pose.coarse import ray, rotation_between, template_pose
 from cnos_runtime.pose.config import MaskRules, PoseConfig
 from cnos_runtime.pose.estimate import estimate_pose
-from cnos_runtime.pose.masks import verified_masks
+from cnos_runtime.pose.masks import duplicates, regions_of, verified_masks, weight
 from cnos_runtime.pose.models import mask_box
-from cnos_runtime.pose.refine import perturbed, rotation_from_vector
+from cnos_runtime.pose.refine import perturbed, rotation_from_vector, verify
 from cnos_runtime.pose.render import Window, load_mesh
 
 
@@ -124,6 +127,49 @@ def test_partial_mask_grows_and_merged_mask_splits(model):
     assert len(outputs) == 2
     centres = sorted(float(out.estimate.t[0]) for out in outputs)
     np.testing.assert_allclose(centres, sorted([t0[0], t1[0]]), atol=5.0)
+
+
+def test_two_partial_proposals_grow_into_duplicates_and_one_is_suppressed(model):
+    """The left and the right part of one instance both grow to its silhouette: the second is a duplicate of the
+    first (mask IoU >= duplicate_iou, same object) and is dropped; another object's mask there is kept."""
+    rng = np.random.default_rng(11)
+    R0, t0 = pose_near_view(model, rng, 3)
+    depth, mask = scene(model, R0, t0)
+    middle = int(np.median(np.nonzero(mask)[1]))
+    grown = []
+    for part in (mask & (np.arange(SHAPE[1]) >= middle - 4), mask & (np.arange(SHAPE[1]) < middle + 4)):
+        crop, box = crop_of(part)
+        estimate = estimate_pose(model, oracle_views(model, R0), crop, box, K, SHAPE, depth)
+        [output] = verified_masks(crop, box, estimate, None, MaskRules())
+        grown.append(output)
+    regions = regions_of(grown + grown[:1], SHAPE)
+    full = [regions.full(index).numpy() for index in range(2)]
+    assert (full[0] & full[1]).sum() / (full[0] | full[1]).sum() > 0.9  # both became the whole instance
+    dropped = duplicates(regions, torch.tensor([1, 1, 2]), MaskRules().duplicate_iou)
+    assert dropped.tolist() == [False, True, False]
+    assert not duplicates(regions, torch.tensor([1, 1, 2]), 1.01).any()
+
+
+def test_a_sliver_of_a_posed_model_is_down_weighted(model):
+    """A pose that covers a small patch and agrees with the depth, but whose silhouette is far larger than the
+    patch (a piece of the table under a flat object), weighs the score down more than a pose that fits."""
+    rng = np.random.default_rng(3)
+    R0, t0 = pose_near_view(model, rng, 9)
+    depth, mask = scene(model, R0, t0)
+    views = oracle_views(model, R0)
+    crop, box = crop_of(mask)
+    whole = estimate_pose(model, views, crop, box, K, SHAPE, depth)
+    ys, xs = np.nonzero(mask)
+    patch = mask & (np.abs(np.arange(SHAPE[0])[:, None] - np.median(ys)) < 4) \
+        & (np.abs(np.arange(SHAPE[1])[None] - np.median(xs)) < 4)
+    window = whole.verification.window  # step 1: the full-resolution check of the whole mask's pose
+    check = verify(model, whole.R, whole.t, K, window, window.sample(patch), window.sample(depth),
+                   0.05 * model.diameter)
+    sliver = dataclasses.replace(whole, verification=check)
+    rules = MaskRules()
+    assert sliver.verification.coverage > 0.95 and sliver.verification.agreement > 0.9
+    assert weight(whole, rules) > 0.9
+    assert weight(sliver, rules) < rules.floor + 0.1
 
 
 def test_perturbed_zero_is_identity(model):
