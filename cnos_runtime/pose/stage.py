@@ -64,7 +64,7 @@ class PoseStage:
             raise DepthError("the pose stage needs the camera intrinsics K (e.g. --camera CAM.json)")
         K = check_K(K)
         start = time.perf_counter()
-        shape = tuple(image.shape[:2])
+        shape = (int(image.shape[0]), int(image.shape[1]))
         orders = self.view_orders(image, detections)
         estimates = []
         for index, order in enumerate(orders):
