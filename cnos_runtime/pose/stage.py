@@ -18,7 +18,7 @@ from ..errors import CnosError
 from ..preprocess import crop_regions, proposal_image
 from .config import MaskRules, PoseConfig
 from .estimate import PoseEstimate, estimate_pose
-from .masks import regions_of, verified_masks
+from .masks import duplicates, regions_of, verified_masks
 from .models import ObjectModel, load_models
 
 
@@ -65,7 +65,7 @@ class PoseStage:
             raise DepthError("the pose stage needs the camera intrinsics K (e.g. --camera CAM.json)")
         K = check_K(K)
         start = time.perf_counter()
-        shape = tuple(image.shape[:2])
+        shape = (int(image.shape[0]), int(image.shape[1]))
         orders = self.view_orders(image, detections)
         estimates = []
         for index, order in enumerate(orders):
@@ -86,7 +86,8 @@ class PoseStage:
         return dataclasses.replace(estimate, R=R, t=t)
 
     def _verified(self, detections, estimates: list[PoseEstimate], orders, shape, depth, K):
-        """Detections whose masks and scores the poses verified (split proposals add detections)."""
+        """Detections whose masks and scores the poses verified (split proposals add detections), best first,
+        without the duplicates the fixed masks make (`masks.duplicates`)."""
         from ..segmenter import Detections
 
         outputs, sources = [], []
@@ -105,6 +106,8 @@ class PoseStage:
         scores = detections.scores[source] * torch.tensor([out.factor for out in outputs], dtype=torch.float32)
         order = torch.argsort(scores, descending=True, stable=True)
         regions = regions_of([outputs[i] for i in order.tolist()], detections.regions.size)
+        keep = ~duplicates(regions, detections.obj_ids[source[order]], self.rules.duplicate_iou)
+        order, regions = order[keep], regions.select(keep)
         formulas = None if detections.formulas is None else [detections.formulas[i] for i in source[order].tolist()]
         verified = Detections(regions, regions.offsets.to(detections.boxes.dtype), detections.obj_ids[source[order]],
                               scores[order], dict(detections.timings), formulas)
