@@ -29,7 +29,7 @@ from cnos_runtime.batch import ImageResult
 from cnos_runtime.checkpoints import Checkpoints
 from cnos_runtime.commands import infer_bop as infer_command
 from cnos_runtime.descriptors import build_descriptor
-from cnos_runtime.distributed import segment_images_ray
+from cnos_runtime.distributed import SegmenterWorker, pool_size, segment_images_ray
 from cnos_runtime.errors import CnosError
 from cnos_runtime.pack import load_pack
 from cnos_runtime.pbr_templates import PbrTemplateConfig, write_pbr_pack
@@ -226,6 +226,7 @@ def test_a_setting_missing_from_older_checkpoints_counts_as_off(tmp_path):
         Checkpoints(tmp_path / RESULTS, {"threshold": 0.5, "overlays": {"top_per_object": 1}}, resume=True)
 
 
+@pytest.mark.slow  # a Ray runtime and two actors; test_a_segmenter_worker_* checks the actor's logic in-process
 def test_ray_actor_pool_equals_the_serial_run(local_ray, dataset_and_bank, serial, serial_overlays, tmp_path,
                                               capsys):
     root, bank = dataset_and_bank
@@ -299,6 +300,7 @@ def test_ray_options_are_refused_before_any_work(dataset_and_bank, serial, tmp_p
     assert {path: path.read_bytes() for path in checkpoints.folder.iterdir()} == before  # not even discarded
 
 
+@pytest.mark.slow  # a Ray runtime; test_pool_size_* checks the same arithmetic without one
 @pytest.mark.parametrize("flags, message", [
     (("--workers", "3"), "--workers 3: the Ray cluster has room for 2 actor(s) (2 CPUs, 0 GPUs; each actor holds "
                          "1 CPU and 0 GPU)"),
@@ -321,6 +323,7 @@ def test_more_actors_than_the_cluster_holds_are_refused(local_ray, dataset_and_b
     assert not thread.is_alive() and outcome == {"error": message}
 
 
+@pytest.mark.slow  # a Ray runtime and two actors; see test_a_segmenter_worker_builds_its_segmenter_once
 def test_each_actor_builds_its_segmenter_once(local_ray, dataset_and_bank, tmp_path):
     root, bank = dataset_and_bank
     args, layout, builds = infer_args(root, bank, tmp_path), bop_io.DatasetLayout(root), tmp_path / "builds"
@@ -337,6 +340,35 @@ def test_each_actor_builds_its_segmenter_once(local_ray, dataset_and_bank, tmp_p
     assert sorted((result.scene_id, result.image_id) for result in results) == images
     pids = builds.read_text().split()
     assert len(pids) == len(set(pids)) == 2  # one build in each of the two actors, for eight images
+
+
+def test_pool_size_fills_the_cluster_and_refuses_more_actors_than_it_holds():
+    assert pool_size({"CPU": 2.0}, None, 0.0) == 2 and pool_size({"CPU": 2.0}, 1, 0.0) == 1
+    assert pool_size({"CPU": 8.0, "GPU": 1.0}, None, 0.25) == 4  # the GPUs limit it
+    with pytest.raises(CnosError, match=re.escape("--workers 3: the Ray cluster has room for 2 actor(s) (2 CPUs, "
+                                                  "0 GPUs; each actor holds 1 CPU and 0 GPU)")):
+        pool_size({"CPU": 2.0}, 3, 0.0)
+    with pytest.raises(CnosError, match=re.escape("the Ray cluster has room for 0 actor(s) (2 CPUs, 0 GPUs; each "
+                                                  "actor holds 1 CPU and 0.5 GPU)")):
+        pool_size({"CPU": 2.0}, None, 0.5)
+
+
+def test_a_segmenter_worker_builds_its_segmenter_once_and_equals_the_serial_run(dataset_and_bank, serial,
+                                                                               tmp_path):
+    """The actor's class, called in this process: one segmenter for all its images, the serial run's results."""
+    root, bank = dataset_and_bank
+    args, layout, builds = infer_args(root, bank, tmp_path), bop_io.DatasetLayout(root), []
+
+    def make_segmenter():
+        builds.append(1)
+        return infer_command.dataset_segmenter(args, layout)
+
+    worker = SegmenterWorker(make_segmenter, functools.partial(infer_command.segmenter_jobs, layout=layout),
+                             pass_image_ids=True, overlay=None)
+    results = [worker.segment((0, im_id)) for im_id in range(IMAGES)]
+    assert len(builds) == 1
+    assert [(result.scene_id, result.image_id) for result in results] == [(0, im_id) for im_id in range(IMAGES)]
+    assert_same_results([entry for result in results for entry in result.entries], serial)
 
 
 def actor_pids(ancestor: int | None = None) -> list[int]:
