@@ -27,7 +27,8 @@ REPO = Path(__file__).resolve().parents[2]
 
 @pytest.fixture(scope="module")
 def vits14():
-    return build_descriptor("dinov2_vits14", weights=RANDOM_WEIGHTS)
+    """ViT-S/14 at its full width and patch grid with 2 of its 12 blocks: the bank reads only its outputs."""
+    return build_descriptor("dinov2_vits14", weights=RANDOM_WEIGHTS, depth=2)
 
 
 @pytest.fixture
@@ -129,7 +130,7 @@ def test_other_descriptor_or_weights_are_refused(vits14_built, lite0, tmp_path):
         load_bank(out, expected_descriptor=lite0)
     with pytest.raises(CnosError, match="not 'dinov2_vitl14'"):
         load_bank(out, expected_descriptor="dinov2_vitl14")
-    other_weights = build_descriptor("dinov2_vits14", weights=RANDOM_WEIGHTS)
+    other_weights = build_descriptor("dinov2_vits14", weights=RANDOM_WEIGHTS, depth=1)
     other_weights.weights_sha256 = "f" * 64  # same architecture, other checkpoint
     expected = r"weights_sha256 is 'random-seed0' but the dinov2_vits14 descriptor has 'f{64}'"
     with pytest.raises(CnosError, match=expected):

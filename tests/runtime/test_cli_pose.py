@@ -55,6 +55,7 @@ def whole_object(folder):
     return np.reshape(whole["R"], (3, 3)), np.asarray(whole["t"]), whole
 
 
+@pytest.mark.slow  # the whole CLI chain; test_pose.py recovers depth poses in-process
 def test_segment_pose_with_depth(rgbd, bank_file, truth):
     assert segment(rgbd, bank_file, "--depth", str(rgbd / "depth.png"), "--camera", str(rgbd / "camera.json"),
                    "--vis", str(rgbd / "vis")) == 0
@@ -65,6 +66,7 @@ def test_segment_pose_with_depth(rgbd, bank_file, truth):
     assert (rgbd / "vis" / "image.png").is_file()
 
 
+@pytest.mark.slow  # the whole CLI chain; test_pose.py recovers RGB poses in-process
 def test_segment_pose_rgb_only(rgbd, bank_file, truth):
     assert segment(rgbd, bank_file, "--camera", str(rgbd / "camera.json")) == 0
     _, t, _ = whole_object(rgbd)
@@ -134,6 +136,7 @@ def test_verify_splits_a_merged_detection_and_grows_a_partial_one(bank_file, tru
     assert torch.all(verified.scores[:-1] >= verified.scores[1:])
 
 
+@pytest.mark.slow  # the whole infer-bop chain with poses
 def test_infer_bop_pose_writes_bop_pose_csv(rgbd, bank_file, truth, tmp_path):
     from cnos_runtime.bop_io import save_json_atomic
 

@@ -53,6 +53,7 @@ def test_segment_rgbd_with_sam6d(rgbd, bank_file):
     assert [{**entry, "time": 0} for entry in again] == [{**entry, "time": 0} for entry in entries]
 
 
+@pytest.mark.slow  # two CLI chains; test_scoring.py checks the sam6d+ choices
 def test_segment_rgbd_with_sam6d_plus(rgbd, bank_file):
     """`--scoring sam6d+` runs the same scores with the project's choices: other numbers, same formula."""
     depth = ("--depth", str(rgbd / "depth.png"), "--camera", str(rgbd / "camera.json"))
@@ -194,6 +195,7 @@ def test_infer_bop_refuses_bad_camera_values_naming_scene_camera_and_the_field(d
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow  # a two-image CLI chain; test_cli_outputs.py checks the publish-nothing rule
 def test_a_later_images_zero_depth_publishes_no_overlay(rgbd, bank_file, capsys):
     """Zero depth found at the second image: exit 1 naming its file, no results and no overlay at all (not even
     the first image's); this is what the README must say."""

@@ -1,6 +1,7 @@
 """Descriptors: real DINOv2 (timm) and EfficientNet-Lite0 architectures, official-format checkpoints written
 here, clear errors for wrong ones, no network."""
 
+import functools
 import urllib.error
 
 import numpy as np
@@ -29,9 +30,15 @@ def no_network(tmp_path, monkeypatch):
 
 def meta_checkpoint(timm_name, dim, seed=1, **overrides):
     """A state dict with Meta's key names, as `dinov2_*_pretrain.pth` holds them: 518 px (37x37 pos_embed),
-    a `mask_token`, and for ViT-G the fused SwiGLU `mlp.w12` / `mlp.w3`."""
+    a `mask_token`, and for ViT-G the fused SwiGLU `mlp.w12` / `mlp.w3`. A new dict each call (tests edit
+    it); its tensors are made once per arguments and must not be changed in place."""
+    return dict(_meta_state(timm_name, dim, seed, tuple(sorted(overrides.items()))))
+
+
+@functools.cache
+def _meta_state(timm_name, dim, seed, overrides):
     torch.manual_seed(seed)
-    source = timm.create_model(timm_name, pretrained=False, img_size=518, num_classes=0, **overrides)
+    source = timm.create_model(timm_name, pretrained=False, img_size=518, num_classes=0, **dict(overrides))
     state = {}
     for key, value in source.state_dict().items():
         key = key.replace("mlp.fc1", "mlp.w12").replace("mlp.fc2", "mlp.w3") if "giant" in timm_name else key
@@ -52,7 +59,7 @@ def test_registry_names():
 
 
 def test_vits14_random_weights_give_normalised_rows():
-    descriptor = build_descriptor("dinov2_vits14", weights=RANDOM_WEIGHTS, chunk_size=2)
+    descriptor = build_descriptor("dinov2_vits14", weights=RANDOM_WEIGHTS, chunk_size=2, depth=2)
     assert descriptor.dim == 384 and descriptor.input_size == 224
     crops = random_crops(5)
     features = descriptor(crops)
@@ -66,7 +73,7 @@ def test_vits14_random_weights_give_normalised_rows():
 
 
 def test_output_is_the_final_norm_of_the_cls_token():
-    descriptor = build_descriptor("dinov2_vits14", weights=RANDOM_WEIGHTS)
+    descriptor = build_descriptor("dinov2_vits14", weights=RANDOM_WEIGHTS, depth=3)
     model = descriptor.model
     crops = random_crops(2, seed=3)
     with torch.inference_mode():
@@ -174,7 +181,7 @@ def test_pickle_with_code_is_not_run(tmp_path):
 
 
 def test_bad_batch_shape():
-    descriptor = build_descriptor("dinov2_vits14", weights=RANDOM_WEIGHTS)
+    descriptor = build_descriptor("dinov2_vits14", weights=RANDOM_WEIGHTS, depth=1)
     with pytest.raises(CnosError, match=r"expected crops \[N, 3, 224, 224\], got \[2, 3, 64, 64\]"):
         descriptor(torch.zeros(2, 3, 64, 64))
 
