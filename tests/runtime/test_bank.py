@@ -89,8 +89,7 @@ def test_sam6d_tensors_patches_rotations_and_points(vits14_built, vits14):
     assert points[0].std(axis=0).min() > 3  # spread over the surface, not one corner
 
 
-def test_loaded_bank_reads_only_the_asked_templates(pack, lite0, tmp_path, monkeypatch):
-    bank = build_bank(pack, lite0, progress=False)
+def test_loaded_bank_reads_only_the_asked_templates(bank, tmp_path):
     loaded = load_bank(save_bank(bank, tmp_path / "bank.safetensors"))
     assert loaded.patches is None and loaded.path == tmp_path / "bank.safetensors"
     torch.testing.assert_close(loaded.patch_coverage, bank.patch_coverage)
@@ -101,12 +100,11 @@ def test_loaded_bank_reads_only_the_asked_templates(pack, lite0, tmp_path, monke
     assert read.dtype == torch.float32 and read.shape == (3, 49, 1280)
 
 
-def test_a_version_1_bank_works_for_cnos_and_is_refused_for_sam6d(pack, lite0, tmp_path):
-    built = build_bank(pack, lite0, progress=False)
-    old = Bank(built.descriptors, built.obj_ids, {**built.metadata, "version": 1})
+def test_a_version_1_bank_works_for_cnos_and_is_refused_for_sam6d(bank, lite0, tmp_path):
+    old = Bank(bank.descriptors, bank.obj_ids, {**bank.metadata, "version": 1})
     out = save_bank(old, tmp_path / "old.safetensors")
     loaded = load_bank(out, expected_descriptor=lite0)
-    torch.testing.assert_close(loaded.descriptors, built.descriptors)
+    torch.testing.assert_close(loaded.descriptors, bank.descriptors)
     with pytest.raises(CnosError, match=r"old\.safetensors: bank \(version 1\) has no patch descriptors.*rebuild it "
                                         r"with `cnos bank PACK --descriptor efficientnet_lite0 --out BANK`"):
         loaded.check_sam6d(str(out))
@@ -153,15 +151,14 @@ def test_corrupt_and_foreign_files(tmp_path):
         load_bank(tmp_path / "absent.safetensors")
 
 
-def test_truncated_bank_is_refused(pack, lite0, tmp_path):
-    out = save_bank(build_bank(pack, lite0, progress=False), tmp_path / "bank.safetensors")
+def test_truncated_bank_is_refused(bank, tmp_path):
+    out = save_bank(bank, tmp_path / "bank.safetensors")
     out.write_bytes(out.read_bytes()[:-100])
     with pytest.raises(CnosError, match=r"bank\.safetensors: not a readable bank file"):
         load_bank(out)
 
 
-def test_failed_write_keeps_previous_bank(pack, lite0, tmp_path, monkeypatch):
-    bank = build_bank(pack, lite0, progress=False)
+def test_failed_write_keeps_previous_bank(bank, tmp_path, monkeypatch):
     out = save_bank(bank, tmp_path / "bank.safetensors")
     before = out.read_bytes()
 
@@ -173,7 +170,7 @@ def test_failed_write_keeps_previous_bank(pack, lite0, tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         save_bank(bank, out)
     assert out.read_bytes() == before
-    assert sorted(p.name for p in tmp_path.iterdir()) == [".pack.lock", "bank.safetensors", "pack"]
+    assert [p.name for p in tmp_path.iterdir()] == ["bank.safetensors"]  # no temporary left
 
 
 def test_uneven_views_and_empty_masks_are_refused(tmp_path, lite0):
