@@ -9,7 +9,7 @@ pytest.importorskip("open3d")
 
 from helpers.full_masks import full_masks
 
-from cnos_runtime.config import ClassicalConfig, RgbdConfig
+from cnos_runtime.config import RgbdConfig
 from cnos_runtime.errors import CnosError
 from cnos_runtime.proposals import PROPOSERS, boxes_from_masks, build_proposer
 
@@ -128,13 +128,17 @@ def test_the_same_input_gives_the_same_proposals():
     assert torch.equal(first.scores, second.scores)
 
 
-def test_the_union_with_classical_keeps_every_rgbd_mask_and_no_duplicates():
+@pytest.fixture(scope="module")
+def tabletop_proposals():
+    """Each proposer's proposals of the tabletop, called with context it may not use (scene and image ids)."""
     image, depth, K, _ = tabletop()
-    rgbd = build_proposer("rgbd")(image, depth=depth, K=K)
-    union_proposer = build_proposer("rgbd+classical")
+    return {name: build_proposer(name)(image, depth=depth, K=K, scene_id=1, image_id=0)
+            for name in ("classical", "rgbd+classical", "rgbd")}
+
+
+def test_the_union_with_classical_keeps_every_rgbd_mask_and_no_duplicates(tabletop_proposals):
+    rgbd, union, classical = (tabletop_proposals[name] for name in ("rgbd", "rgbd+classical", "classical"))
     assert PROPOSERS["rgbd+classical"].needs_depth
-    union = union_proposer(image, depth=depth, K=K)
-    classical = build_proposer("classical", config=ClassicalConfig())(image)
     assert len(rgbd) < len(union) <= len(rgbd) + len(classical)
     assert torch.equal(full_masks(union.regions)[: len(rgbd)], full_masks(rgbd.regions))
     grid = full_masks(union.regions)[:, ::4, ::4].flatten(1).float()
@@ -145,10 +149,8 @@ def test_the_union_with_classical_keeps_every_rgbd_mask_and_no_duplicates():
 
 
 @pytest.mark.parametrize("name", ["classical", "rgbd+classical", "rgbd"])
-def test_proposers_ignore_context_they_do_not_use(name):
-    image, depth, K, _ = tabletop()
-    proposals = build_proposer(name)(image, depth=depth, K=K, scene_id=1, image_id=0)
-    assert len(proposals) > 0
+def test_proposers_ignore_context_they_do_not_use(tabletop_proposals, name):
+    assert len(tabletop_proposals[name]) > 0
 
 
 def test_missing_or_bad_depth_and_intrinsics_are_clear_errors():
