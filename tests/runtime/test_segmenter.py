@@ -75,7 +75,7 @@ def test_proposals_all_filtered_out_give_an_empty_result(bank, lite0):
 
 
 def test_a_bank_from_another_descriptor_is_refused(bank):
-    vits14 = build_descriptor("dinov2_vits14", weights=RANDOM_WEIGHTS)
+    vits14 = build_descriptor("dinov2_vits14", weights=RANDOM_WEIGHTS, depth=1)
     with pytest.raises(CnosError, match="built with descriptor 'efficientnet_lite0', not 'dinov2_vits14'"):
         Segmenter(bank, build_proposer("classical"), vits14)
 
@@ -92,11 +92,11 @@ def test_a_non_image_is_refused(bank, lite0):
         segmenter.segment(np.zeros((60, 80), np.float32))
 
 
-def test_build_segmenter_takes_the_banks_descriptor_and_the_named_proposer(bank):
+def test_build_segmenter_takes_the_banks_descriptor_and_the_named_proposer(bank, lite0):
     segmenter = build_segmenter(bank, "classical")
     assert segmenter.descriptor.name == bank.descriptor_name == "efficientnet_lite0"
     image, _ = scene()
-    expected = Segmenter(bank, build_proposer("classical"), build_descriptor("efficientnet_lite0")).segment(image)
+    expected = Segmenter(bank, build_proposer("classical"), lite0).segment(image)
     detections = segmenter.segment(image)
     assert detections.obj_ids.tolist() == expected.obj_ids.tolist()
     assert torch.equal(detections.scores, expected.scores)
