@@ -24,11 +24,19 @@ INSTALL_HINT = "the fastsam proposer needs ultralytics: pip install 'opencnos[fa
 
 
 def import_fastsam():
-    """ultralytics' FastSAM class, or a CnosError naming the extra to install."""
+    """ultralytics' FastSAM class, or a CnosError naming the extra to install.
+
+    Importing ultralytics replaces PIL.Image.open with a wrapper that, on a file Pillow cannot identify, installs
+    and imports pi-heif (offline: ModuleNotFoundError), so every unreadable image read afterwards would lose its
+    one-line error; Pillow's own Image.open is put back (the runtime reads no HEIF)."""
     try:
         from ultralytics import FastSAM
+        from ultralytics.utils import patches
     except ImportError as error:
         raise CnosError(f"{INSTALL_HINT} ({error})") from None
+    from PIL import Image
+
+    Image.open = getattr(patches, "_image_open", Image.open)
     return FastSAM
 
 

@@ -199,6 +199,19 @@ def test_fastsam_never_unpickles_a_checkpoint_that_is_not_an_official_release(tm
     assert marker.exists()
 
 
+def test_an_unreadable_image_is_still_a_one_line_error_once_ultralytics_is_loaded(tmp_path):
+    """ultralytics patches PIL.Image.open at import (an unidentified file makes it fetch pi-heif);
+    import_fastsam puts Pillow's own back, so bop_io still names the file."""
+    pytest.importorskip("ultralytics")
+    from cnos_runtime.bop_io import read_mask
+    from cnos_runtime.proposals.fastsam import import_fastsam
+
+    import_fastsam()
+    (tmp_path / "broken.png").write_bytes(b"")
+    with pytest.raises(CnosError, match=r"broken\.png"):
+        read_mask(tmp_path / "broken.png")
+
+
 def write_gt_scene(root, masks):
     """A one-image BOP split test/000001 with `masks` as mask_visib files."""
     layout = DatasetLayout(root, "test")
