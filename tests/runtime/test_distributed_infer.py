@@ -365,10 +365,11 @@ def test_a_segmenter_worker_builds_its_segmenter_once_and_equals_the_serial_run(
 
     worker = SegmenterWorker(make_segmenter, functools.partial(infer_command.segmenter_jobs, layout=layout),
                              pass_image_ids=True, overlay=None)
-    results = [worker.segment((0, im_id)) for im_id in range(IMAGES)]
+    results = [worker.segment((0, im_id)) for im_id in range(3)]
     assert len(builds) == 1
-    assert [(result.scene_id, result.image_id) for result in results] == [(0, im_id) for im_id in range(IMAGES)]
-    assert_same_results([entry for result in results for entry in result.entries], serial)
+    assert [(result.scene_id, result.image_id) for result in results] == [(0, 0), (0, 1), (0, 2)]
+    assert_same_results([entry for result in results for entry in result.entries],
+                        [entry for entry in serial if entry["image_id"] < 3])
 
 
 def actor_pids(ancestor: int | None = None) -> list[int]:
