@@ -1,7 +1,10 @@
 """The pose stage on a Segmenter's Detections: ranks each detection's templates by descriptor similarity, poses
-it (`estimate.estimate_pose`) and, with `PoseConfig.verify`, lets the posed model fix the masks
-(`masks.verified_masks`). The Detections come back with `poses` (one PoseEstimate per detection, posing the
-model file the user onboarded: `ObjectModel.source_pose`) and a `pose` stage time."""
+it (`estimate.estimate_pose`) as its labelled object and, with `PoseConfig.objects` > 1, as the objects its
+descriptor resembles most, relabelling it where another object's pose verifies clearly better (its score then
+scaled by that object's descriptor similarity relative to the label's, at most 1), and, with
+`PoseConfig.verify`, lets the posed model fix the masks (`masks.verified_masks`). The Detections come back with
+`poses` (one PoseEstimate per detection, posing the model file the user onboarded: `ObjectModel.source_pose`)
+and a `pose` stage time."""
 
 from __future__ import annotations
 
@@ -20,6 +23,13 @@ from .config import MaskRules, PoseConfig
 from .estimate import PoseEstimate, estimate_pose
 from .masks import duplicates, regions_of, verified_masks
 from .models import ObjectModel, load_models
+
+
+def chosen_object(scores: list[float], margin: float) -> int:
+    """The candidate kept: the labelled one (first) unless another's pose verifies better by more than
+    `margin`, then the best-verifying one."""
+    best = int(np.argmax(scores))
+    return best if scores[best] > scores[0] + margin else 0
 
 
 def bank_pack(bank) -> Path:
@@ -45,8 +55,10 @@ class PoseStage:
         """The stage with the models of the bank's pack (or `pack`)."""
         return cls(bank, descriptor, load_models(pack or bank_pack(bank), bank.obj_ids), config)
 
-    def view_orders(self, image: np.ndarray, detections) -> list[np.ndarray]:
-        """Each detection's template views, most similar descriptor first."""
+    def candidates(self, image: np.ndarray, detections) -> list[list[tuple[int, np.ndarray, float]]]:
+        """Each detection's candidate objects as (obj_id, its template views most similar descriptor first, its
+        similarity: the mean of its `top_views` best template similarities, as CNOS scores): the labelled
+        object first, then the `objects` - 1 others most similar."""
         if len(detections) == 0:
             return []
         preprocess = self.bank.preprocess_config
@@ -54,11 +66,17 @@ class PoseStage:
                              detections.regions.offsets.numpy(), preprocess)
         with torch.inference_mode():
             query = F.normalize(self.descriptor(crops).float().cpu(), dim=-1)
-        orders = []
-        for row, obj_id in zip(query, detections.obj_ids.tolist(), strict=True):
-            similarity = self.templates[self.obj_index[int(obj_id)]] @ row
-            orders.append(torch.argsort(similarity, descending=True).numpy())
-        return orders
+        similarity = torch.einsum("ovd,nd->nov", self.templates, query)  # [detections, objects, views]
+        top = min(self.config.top_views, similarity.shape[-1])
+        support = similarity.topk(top, dim=-1).values.mean(dim=-1)
+        obj_ids = [int(obj_id) for obj_id in self.bank.obj_ids]
+        found = []
+        for index, obj_id in enumerate(detections.obj_ids.tolist()):
+            labelled = self.obj_index[int(obj_id)]
+            others = [int(i) for i in torch.argsort(support[index], descending=True).tolist() if i != labelled]
+            found.append([(obj_ids[i], torch.argsort(similarity[index, i], descending=True).numpy(),
+                           float(support[index, i])) for i in [labelled, *others][:self.config.objects]])
+        return found
 
     def __call__(self, image: np.ndarray, detections, depth: np.ndarray | None, K) -> object:
         if K is None:
@@ -66,13 +84,21 @@ class PoseStage:
         K = check_K(K)
         start = time.perf_counter()
         shape = (int(image.shape[0]), int(image.shape[1]))
-        orders = self.view_orders(image, detections)
-        estimates = []
-        for index, order in enumerate(orders):
-            model = self.models[int(detections.obj_ids[index])]
+        estimates, orders, obj_ids, factors = [], [], [], []
+        for index, options in enumerate(self.candidates(image, detections)):
             crop = detections.regions.crops[index].numpy()
-            estimates.append(estimate_pose(model, order, crop, detections.regions.offsets[index].tolist(), K,
-                                           shape, depth, self.config))
+            offset = detections.regions.offsets[index].tolist()
+            posed = [estimate_pose(self.models[obj_id], order, crop, offset, K, shape, depth, self.config)
+                     for obj_id, order, _ in options]
+            best = chosen_object([estimate.score for estimate in posed], self.config.relabel_margin)
+            estimates.append(posed[best])
+            orders.append(options[best][1])
+            obj_ids.append(options[best][0])
+            factors.append(min(1.0, options[best][2] / max(options[0][2], 1e-6)))
+        if estimates:
+            detections = dataclasses.replace(
+                detections, obj_ids=torch.tensor(obj_ids, dtype=detections.obj_ids.dtype),
+                scores=detections.scores * torch.tensor(factors, dtype=detections.scores.dtype))
         if self.config.verify:
             detections, estimates = self._verified(detections, estimates, orders, shape, depth, K)
         detections.poses = [self.in_source_frame(estimate, obj_id)
