@@ -84,9 +84,11 @@ def shaded(depth: np.ndarray, colour=(200, 120, 40), background=(90, 90, 90)) ->
     return image
 
 
-def write_pose_pack(root, obj_id: int = 1, views: int = 24, size: int = 128, model_to_source: dict | None = None):
-    """A template pack of the asymmetric mesh with `views` templates rendered by the pose stage's renderer (and
-    the manifest's `model_to_source`, when given)."""
+def write_pose_pack(root, obj_id: int = 1, views: int = 24, size: int = 128, model_to_source: dict | None = None,
+                    others: dict | None = None):
+    """A template pack of the asymmetric mesh (object `obj_id`, and of the meshes `others` {obj_id: mesh} when
+    given) with `views` templates each rendered by the pose stage's renderer (and the manifest's
+    `model_to_source` on `obj_id`, when given)."""
     from pathlib import Path
 
     import open3d as o3d
@@ -95,31 +97,35 @@ def write_pose_pack(root, obj_id: int = 1, views: int = 24, size: int = 128, mod
     from cnos_runtime import pack
 
     root = Path(root)
-    mesh = asymmetric_mesh()
-    renderer = mesh_renderer(mesh)
     K_t = np.array([[150.0, 0.0, (size - 1) / 2], [0.0, 150.0, (size - 1) / 2], [0.0, 0.0, 1.0]])
+    objects, diameters = [], {}
     with pack.pack_writer(root) as temp:
-        model = temp / pack.model_file(obj_id)
-        model.parent.mkdir(parents=True)
-        o3d.io.write_triangle_mesh(str(model), mesh, write_ascii=True)
-        folder = temp / pack.object_folder(obj_id)
-        for kind in (pack.RGB_DIR, pack.MASK_DIR, pack.MASK_VISIB_DIR):
-            (folder / kind).mkdir(parents=True)
-        cameras, scene_gt = {}, {}
-        for view_id, direction in enumerate(fibonacci(views)):
-            R, t = look_at(direction)
-            depth = renderer.depth(R, t, K_t, Window(0, 0, size, size))
-            Image.fromarray(shaded(depth, background=(0, 0, 0))).save(folder / pack.view_file(pack.RGB_DIR, view_id))
-            for kind in (pack.MASK_DIR, pack.MASK_VISIB_DIR):
-                Image.fromarray(((depth > 0) * 255).astype(np.uint8)).save(folder / pack.mask_file(kind, view_id))
-            cameras[view_id] = {"cam_K": K_t.ravel(), "depth_scale": 1.0}
-            scene_gt[view_id] = [{"obj_id": obj_id, "cam_R_m2c": R.ravel(), "cam_t_m2c": t}]
-        pack.write_object_files(folder, cameras, scene_gt)
-        objects = [{"obj_id": obj_id, "name": "asymmetric", "model": pack.model_file(obj_id),
-                    "source_sha256": pack.sha256_file(model), "diameter_mm": renderer.diameter, "views": views}]
+        for number, mesh in {obj_id: asymmetric_mesh(), **(others or {})}.items():
+            renderer = mesh_renderer(mesh)
+            model = temp / pack.model_file(number)
+            model.parent.mkdir(parents=True, exist_ok=True)
+            o3d.io.write_triangle_mesh(str(model), mesh, write_ascii=True)
+            folder = temp / pack.object_folder(number)
+            for kind in (pack.RGB_DIR, pack.MASK_DIR, pack.MASK_VISIB_DIR):
+                (folder / kind).mkdir(parents=True)
+            cameras, scene_gt = {}, {}
+            for view_id, direction in enumerate(fibonacci(views)):
+                R, t = look_at(direction)
+                depth = renderer.depth(R, t, K_t, Window(0, 0, size, size))
+                Image.fromarray(shaded(depth, background=(0, 0, 0))).save(folder / pack.view_file(pack.RGB_DIR,
+                                                                                                  view_id))
+                for kind in (pack.MASK_DIR, pack.MASK_VISIB_DIR):
+                    Image.fromarray(((depth > 0) * 255).astype(np.uint8)).save(folder / pack.mask_file(kind, view_id))
+                cameras[view_id] = {"cam_K": K_t.ravel(), "depth_scale": 1.0}
+                scene_gt[view_id] = [{"obj_id": number, "cam_R_m2c": R.ravel(), "cam_t_m2c": t}]
+            pack.write_object_files(folder, cameras, scene_gt)
+            objects.append({"obj_id": number, "name": "asymmetric" if number == obj_id else f"other{number}",
+                            "model": pack.model_file(number), "source_sha256": pack.sha256_file(model),
+                            "diameter_mm": renderer.diameter, "views": views})
+            diameters[number] = {"diameter": renderer.diameter}
         if model_to_source is not None:
             objects[0][pack.MODEL_TO_SOURCE] = model_to_source
         pack.write_manifest(temp, {"created_by": {"tool": "tests", "version": "0"},
                                    "viewpoints": {"source": "synthetic", "count": views}, "objects": objects},
-                            {obj_id: {"diameter": renderer.diameter}})
+                            diameters)
     return root

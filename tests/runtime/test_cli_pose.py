@@ -155,6 +155,42 @@ def test_verify_splits_a_merged_detection_and_grows_a_partial_one(bank_file, tru
     assert torch.all(verified.scores[:-1] >= verified.scores[1:])
 
 
+def test_a_detection_labelled_as_another_object_is_relabelled_by_its_pose(truth, tmp_path):
+    """A bank of the asymmetric object (1) and a plain bar (2); the whole mask of object 1 labelled 2: with
+    PoseConfig(objects=2) it is posed as both, object 1's pose verifies clearly better and wins, and its score
+    is scaled by at most 1; with objects=1 the label stays."""
+    import open3d as o3d
+    import torch
+
+    from cnos_runtime.bank import load_bank
+    from cnos_runtime.descriptors import build_descriptor
+    from cnos_runtime.masks import MaskRegions
+    from cnos_runtime.pose.config import PoseConfig
+    from cnos_runtime.pose.stage import PoseStage
+    from cnos_runtime.segmenter import Detections
+
+    bar = o3d.geometry.TriangleMesh.create_box(90, 16, 16).translate((-45, -8, -8))
+    pack = write_pose_pack(tmp_path / "pack", views=12, others={2: bar})
+    out = tmp_path / "b.safetensors"
+    assert main(["bank", str(pack), "--descriptor", "efficientnet_lite0", "--out", str(out)]) == 0
+    bank = load_bank(out)
+    R, t = truth
+    depth, mask = scene(synthetic_model(views=4), R, t)
+    image = shaded(depth)
+    depth = np.where(mask, depth, WALL).astype(np.float32)
+    descriptor = build_descriptor("efficientnet_lite0")
+    results = {}
+    for objects in (1, 2):
+        detections = Detections(MaskRegions.from_masks(torch.from_numpy(mask[None])), torch.tensor([[0.0, 0, 1, 1]]),
+                                torch.tensor([2]), torch.tensor([0.8]))
+        stage = PoseStage.for_bank(bank, descriptor, PoseConfig(objects=objects))
+        results[objects] = stage(image, detections, depth, K)
+    assert results[1].obj_ids.tolist() == [2] and results[2].obj_ids.tolist() == [1]
+    assert results[2].poses[0].score > results[1].poses[0].score + PoseConfig().relabel_margin
+    assert rotation_angle(results[2].poses[0].R, R) < 10 and np.linalg.norm(results[2].poses[0].t - t) < 10
+    assert 0 < float(results[2].scores[0]) <= 0.8 + 1e-6
+
+
 @pytest.mark.slow  # the whole infer-bop chain with poses
 def test_infer_bop_pose_writes_bop_pose_csv(rgbd, bank_file, truth, tmp_path):
     from cnos_runtime.bop_io import save_json_atomic
