@@ -240,7 +240,7 @@ def scoring_rows(work: Path, scene: str, bank, descriptor, args, pose_models=Non
                                                      work / f"{method}_{dataset.name}-test.json")
             verified, pose_seconds = None, None
             if pose_models is not None:
-                segmenter.pose = PoseStage(bank, descriptor, pose_models, PoseConfig(verify=True))
+                segmenter.pose = PoseStage(bank, descriptor, pose_models, PoseConfig(verify=True, objects=args.objects))
                 verified, posed, _ = segmentation_ap(segmenter, frames, layout,
                                                      work / f"{method}verify_{dataset.name}-test.json")
                 pose_seconds = median(posed["pose"])
@@ -339,6 +339,8 @@ def main() -> int:
                         help="descriptors of the ablation table")
     parser.add_argument("--verify", action="store_true",
                         help="the scoring table also gets the AP with masks verified by the posed model")
+    parser.add_argument("--objects", type=int, default=PoseConfig().objects,
+                        help="with --verify, PoseConfig.objects: candidate objects each detection is posed as")
     parser.add_argument("--sam2", choices=SAM2_MODEL_TYPES,
                         help="the ablation table also gets SAM 2 proposals (random weights)")
     args = parser.parse_args()

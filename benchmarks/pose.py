@@ -98,6 +98,10 @@ def detect(segmenter: Segmenter, frames: dict, use_depth: bool) -> list:
             for (scene_id, im_id), (image, depth, K) in frames.items()]
 
 
+def mode_name(mode: str, refine: bool) -> str:
+    return f"{mode}-{'refined' if refine else 'coarse'}"
+
+
 def mean(values) -> float:
     return float(np.mean(values)) if len(values) else float("nan")
 
@@ -144,12 +148,12 @@ def scenes_table(work: Path, args) -> None:
                                                     depth=depth, K=K, scene_id=scene_id, image_id=im_id)
                         for (scene_id, im_id), (image, depth, K) in frames.items()}
             segmenter = Segmenter(bank, Replay(proposed), descriptor, SegmenterConfig(scoring="sam6d"))
-            for use_depth in (True, False):
+            for use_depth in sorted({mode.startswith("depth") for mode in args.modes}, reverse=True):
                 detected = detect(segmenter, frames, use_depth)
                 for mode, refine in MODES:
-                    if (mode == "depth") != use_depth:
+                    if (mode == "depth") != use_depth or mode_name(mode, refine) not in args.modes:
                         continue
-                    stage = PoseStage(bank, descriptor, pose_models, PoseConfig(refine=refine))
+                    stage = PoseStage(bank, descriptor, pose_models, PoseConfig(refine=refine, objects=args.objects))
                     pose, steps = pose_rows(stage, detected, frames, use_depth)
                     method = f"bench{proposer_name.replace('+', 'plus')}{mode}{'refined' if refine else 'coarse'}"
                     csv = write_pose_results(work / f"{method}_{dataset.name}-test.csv", pose)
@@ -192,7 +196,9 @@ def lmo_table(work: Path, args) -> None:
                              if (target["scene_id"], target["im_id"]) in kept])
     rows = []
     for refine in (True, False):
-        stage = PoseStage(bank, descriptor, pose_models, PoseConfig(refine=refine))
+        if mode_name("rgb", refine) not in args.modes:
+            continue
+        stage = PoseStage(bank, descriptor, pose_models, PoseConfig(refine=refine, objects=args.objects))
         pose, steps = pose_rows(stage, detected, frames, False)
         csv = write_pose_results(work / f"bench{'refined' if refine else 'coarse'}_lmo-test.csv", pose)
         ar = pose_ar(csv, targets)
@@ -215,12 +221,18 @@ def main() -> int:
     parser.add_argument("--views", type=int, default=42)
     parser.add_argument("--samples", type=int, default=32)
     parser.add_argument("--lmo-images", type=int, default=20)
+    parser.add_argument("--modes", default=",".join(mode_name(*mode) for mode in MODES),
+                        help="rows of the tables, comma-separated, of depth-refined, depth-coarse, rgb-refined, "
+                             "rgb-coarse")
+    parser.add_argument("--objects", type=int, default=PoseConfig().objects,
+                        help="PoseConfig.objects: candidate objects each detection is posed as")
     parser.add_argument("--lmo-pack", type=Path, help="an LM-O template pack (default: onboarded into WORK)")
     args = parser.parse_args()
-    args.scenes, args.proposers = args.scenes.split(","), args.proposers.split(",")
-    unknown = sorted(set(args.tables.split(",")) - set(TABLES)) + sorted(set(args.proposers) - set(PROPOSERS))
+    args.scenes, args.proposers, args.modes = args.scenes.split(","), args.proposers.split(","), args.modes.split(",")
+    unknown = (sorted(set(args.tables.split(",")) - set(TABLES)) + sorted(set(args.proposers) - set(PROPOSERS))
+               + sorted(set(args.modes) - {mode_name(*mode) for mode in MODES}))
     if unknown:
-        parser.error(f"unknown table or proposer: {', '.join(unknown)}")
+        parser.error(f"unknown table, proposer or mode: {', '.join(unknown)}")
     args.work.mkdir(parents=True, exist_ok=True)
     for table in args.tables.split(","):
         TABLES[table](args.work, args)
