@@ -95,10 +95,9 @@ class PoseStage:
             orders.append(options[best][1])
             obj_ids.append(options[best][0])
             factors.append(min(1.0, options[best][2] / max(options[0][2], 1e-6)))
-        if estimates:
-            detections = dataclasses.replace(
-                detections, obj_ids=torch.tensor(obj_ids, dtype=detections.obj_ids.dtype),
-                scores=detections.scores * torch.tensor(factors, dtype=detections.scores.dtype))
+        if estimates:  # relabelled in place, as the poses are set
+            detections.obj_ids = torch.tensor(obj_ids, dtype=detections.obj_ids.dtype)
+            detections.scores = detections.scores * torch.tensor(factors, dtype=detections.scores.dtype)
         if self.config.verify:
             detections, estimates = self._verified(detections, estimates, orders, shape, depth, K)
         detections.poses = [self.in_source_frame(estimate, obj_id)
