@@ -80,7 +80,7 @@ def pose_rows(stage: PoseStage, detected: list, frames: dict, use_depth: bool) -
     for (scene_id, im_id), detections in detected:
         image, depth, K = frames[scene_id, im_id]
         cpu, wall = time.process_time(), time.perf_counter()
-        stage(image, detections, depth if use_depth else None, K)
+        detections = stage(image, detections, depth if use_depth else None, K)
         steps["image_cpu"].append(time.process_time() - cpu)
         steps["image_wall"].append(time.perf_counter() - wall)
         seconds = detections.seconds + detections.timings["pose"]

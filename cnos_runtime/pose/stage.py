@@ -4,7 +4,7 @@ descriptor resembles most, relabelling it where another object's pose verifies c
 scaled by that object's descriptor similarity relative to the label's, at most 1), and, with
 `PoseConfig.verify`, lets the posed model fix the masks (`masks.verified_masks`). The Detections come back with
 `poses` (one PoseEstimate per detection, posing the model file the user onboarded: `ObjectModel.source_pose`)
-and a `pose` stage time."""
+and a `pose` stage time (new Detections: the input is left as it was)."""
 
 from __future__ import annotations
 
@@ -95,7 +95,8 @@ class PoseStage:
             orders.append(options[best][1])
             obj_ids.append(options[best][0])
             factors.append(min(1.0, options[best][2] / max(options[0][2], 1e-6)))
-        if estimates:  # relabelled in place, as the poses are set
+        detections = dataclasses.replace(detections, timings=dict(detections.timings))  # the input stays as it was
+        if estimates:
             detections.obj_ids = torch.tensor(obj_ids, dtype=detections.obj_ids.dtype)
             detections.scores = detections.scores * torch.tensor(factors, dtype=detections.scores.dtype)
         if self.config.verify:
