@@ -11,9 +11,9 @@
   detection against the mask SAM-6D published for that image (the green overlay of reference_ism_result.png).
 
 Rendered scenes, packs and banks are cached in WORK (default `.bench/` in the repository, git-ignored).
-Usage: python benchmarks/accuracy.py [--work DIR] [--tables ablation,scoring,real] [--scenes heldout,cluttered]
-       [--proposers gt,classical,rgbd,rgbd+classical] [--images 12] [--views 42] [--sam2 MODEL]
-       [--descriptors efficientnet_lite0,dinov2_vits14] [--verify]
+Usage: python benchmarks/accuracy.py [--work DIR] [--tables ablation,scoring,real]
+       [--scenes tabletop,heldout,cluttered] [--proposers gt,classical,rgbd,rgbd+classical] [--images 12]
+       [--views 42] [--sam2 MODEL] [--descriptors efficientnet_lite0,dinov2_vits14] [--verify]
 `dinov2_vits14` runs with random weights (no download here): it is a control that shows what the trained
 descriptor contributes, not DINOv2's accuracy. `--sam2 MODEL` adds SAM 2 proposals, also with random weights:
 its row checks the plumbing and gives the time, its AP says nothing about SAM 2.
@@ -71,7 +71,8 @@ from cnos_runtime.segmenter import Detections, Segmenter  # noqa: E402
 DESCRIPTORS = {"efficientnet_lite0": None, "dinov2_vits14 (random)": RANDOM_WEIGHTS}
 PROPOSERS = ("gt", "classical")
 SCORED_PROPOSERS = ("gt", "classical", "rgbd", "rgbd+classical")
-SCENES = ("heldout", "cluttered")
+SCENES = ("heldout", "cluttered")  # the scoring table's default
+SCORED_SCENES = ("tabletop", *SCENES)  # scenes/*.toml it can run (--scenes)
 LM_EXAMPLE = REPO.parent / "shared" / "data" / "real" / "lm_example"
 LM_OBJ_ID = 5
 # (proposer, scoring) pairs run on the LINEMOD example
@@ -329,7 +330,8 @@ def main() -> int:
     parser.add_argument("--work", type=Path, default=REPO / ".bench",
                         help="folder for the rendered data, packs and results (default: .bench, git-ignored)")
     parser.add_argument("--tables", default=",".join(TABLES), help=f"comma-separated, of {', '.join(TABLES)}")
-    parser.add_argument("--scenes", default=",".join(SCENES), help="scenes of the scoring table")
+    parser.add_argument("--scenes", default=",".join(SCENES),
+                        help=f"scenes of the scoring table, of {', '.join(SCORED_SCENES)}")
     parser.add_argument("--proposers", default=",".join(SCORED_PROPOSERS), help="proposers of the scoring table")
     parser.add_argument("--images", type=int, default=12)
     parser.add_argument("--views", type=int, default=42)
@@ -344,7 +346,7 @@ def main() -> int:
     args.scenes, args.proposers = args.scenes.split(","), args.proposers.split(",")
     args.descriptors = args.descriptors.split(",")
     tables = args.tables.split(",")
-    unknown = (sorted(set(tables) - set(TABLES)) + sorted(set(args.scenes) - set(SCENES))
+    unknown = (sorted(set(tables) - set(TABLES)) + sorted(set(args.scenes) - set(SCORED_SCENES))
                + sorted(set(args.proposers) - set(SCORED_PROPOSERS))
                + sorted(set(args.descriptors) - {name.split()[0] for name in DESCRIPTORS}))
     if unknown:
