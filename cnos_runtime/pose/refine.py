@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..depth_render import Window
 from .models import ObjectModel
-from .render import Window
 
 
 @dataclass(frozen=True)
@@ -83,6 +83,15 @@ def icp(model: ObjectModel, R: np.ndarray, t: np.ndarray, points: np.ndarray, it
             camera_to_model = result.transformation
     R_new = camera_to_model[:3, :3].T
     return R_new, -R_new @ camera_to_model[:3, 3]
+
+
+def quick_icp(model: ObjectModel, poses: list, points: np.ndarray, count: int = 150, iterations: int = 8,
+              distance: float = 0.15) -> list:
+    """Each pose after a short ICP (`count` of the points, evenly chosen; `iterations` at one correspondence
+    distance, a fraction of the diameter): cheap enough for every template's coarse pose, so that the poses
+    are compared where they converge rather than where the templates' 30-degree grid left them."""
+    sparse = points[np.linspace(0, len(points) - 1, min(count, len(points))).astype(int)]
+    return [icp(model, R, t, sparse, iterations, (distance,)) for R, t in poses]
 
 
 def verify(model: ObjectModel, R: np.ndarray, t: np.ndarray, K: np.ndarray, window: Window,

@@ -55,6 +55,7 @@ def whole_object(folder):
     return np.reshape(whole["R"], (3, 3)), np.asarray(whole["t"]), whole
 
 
+@pytest.mark.slow  # the whole CLI chain; test_pose.py recovers depth poses in-process
 def test_segment_pose_with_depth(rgbd, bank_file, truth):
     assert segment(rgbd, bank_file, "--depth", str(rgbd / "depth.png"), "--camera", str(rgbd / "camera.json"),
                    "--vis", str(rgbd / "vis")) == 0
@@ -65,6 +66,24 @@ def test_segment_pose_with_depth(rgbd, bank_file, truth):
     assert (rgbd / "vis" / "image.png").is_file()
 
 
+@pytest.mark.slow  # the whole CLI chain; test_pack_loader.py reads model_to_source in-process
+@pytest.mark.timeout(400)  # a bank of its own, then a segmentation
+def test_poses_are_of_the_source_model_the_pack_records(rgbd, truth, tmp_path):
+    """A pack whose model_to_source says the onboarded file is the pack's model turned and moved (X_source =
+    A X_model + a): the poses written are of that file, (R A^T, t - R A^T a), not of the pack's model."""
+    A, a = rotation_from_vector(np.array([0.0, 0.0, np.pi / 2])) @ rotation_from_vector(np.array([0.4, 0, 0])), \
+        np.array([30.0, -20.0, 10.0])
+    pack = write_pose_pack(tmp_path / "moved-pack", model_to_source={"R": A.ravel().tolist(), "t": a.tolist()})
+    bank = tmp_path / "moved.safetensors"
+    assert main(["bank", str(pack), "--descriptor", "efficientnet_lite0", "--out", str(bank)]) == 0
+    assert segment(rgbd, bank, "--depth", str(rgbd / "depth.png"), "--camera", str(rgbd / "camera.json")) == 0
+    R, t, _ = whole_object(rgbd)
+    R_source = truth[0] @ A.T
+    assert rotation_angle(R, R_source) < 10.0 and rotation_angle(R, truth[0]) > 45.0
+    assert np.linalg.norm(t - (truth[1] - R_source @ a)) < 10.0
+
+
+@pytest.mark.slow  # the whole CLI chain; test_pose.py recovers RGB poses in-process
 def test_segment_pose_rgb_only(rgbd, bank_file, truth):
     assert segment(rgbd, bank_file, "--camera", str(rgbd / "camera.json")) == 0
     _, t, _ = whole_object(rgbd)
@@ -99,7 +118,9 @@ def test_missing_or_bad_pack_model_is_one_line_error(rgbd, damage, message, caps
 
 
 def test_verify_splits_a_merged_detection_and_grows_a_partial_one(bank_file, truth):
-    """The Python API: a Segmenter's Detections through PoseStage(verify=True)."""
+    """The Python API: a Segmenter's Detections through PoseStage(verify=True). A merged proposal of two instances
+    splits into both; a partial proposal of one of them grows to its whole silhouette, a duplicate of the split's
+    instance, and is suppressed: one detection per instance is left."""
     import torch
 
     from cnos_runtime.bank import load_bank
@@ -124,16 +145,17 @@ def test_verify_splits_a_merged_detection_and_grows_a_partial_one(bank_file, tru
     bank = load_bank(bank_file)
     stage = PoseStage.for_bank(bank, build_descriptor("efficientnet_lite0"), PoseConfig(verify=True))
     verified = stage(image, detections, depth, K)
-    assert len(verified) == 3 and len(verified.poses) == 3 and verified.timings["pose"] > 0
+    assert len(verified) == 2 and len(verified.poses) == 2 and verified.timings["pose"] > 0
     found = sorted(float(pose.t[0]) for pose in verified.poses)
-    np.testing.assert_allclose(found, sorted([t[0], t[0], other[0]]), atol=5.0)
-    for index in range(3):  # every mask is now one instance's visible silhouette
+    np.testing.assert_allclose(found, sorted([t[0], other[0]]), atol=5.0)
+    for index in range(2):  # every mask is now one instance's visible silhouette
         mask = verified.regions.full(index).numpy()
         truth_mask = mask0 if abs(verified.poses[index].t[0] - t[0]) < 5 else mask1 & ~(mask0 & (depth0 < depth1))
         assert (mask & truth_mask).sum() / (mask | truth_mask).sum() > 0.85
     assert torch.all(verified.scores[:-1] >= verified.scores[1:])
 
 
+@pytest.mark.slow  # the whole infer-bop chain with poses
 def test_infer_bop_pose_writes_bop_pose_csv(rgbd, bank_file, truth, tmp_path):
     from cnos_runtime.bop_io import save_json_atomic
 

@@ -1,18 +1,21 @@
 """The pose stage on a synthetic asymmetric mesh: rendering, coarse poses, ICP and the silhouette search recover
 a known pose from its rendered depth and mask; verification fixes partial and merged masks."""
 
+import dataclasses
+
 import numpy as np
 import pytest
+import torch
 from helpers.pose_synthetic import SHAPE, K, rotation_angle, scene, synthetic_model
 
+from cnos_runtime.depth_render import Window
 from cnos_runtime.errors import CnosError
-from cnos_runtime.pose.coarse import ray, rotation_between, template_pose
+from cnos_runtime.pose.coarse import choose, hypotheses, ray, rotation_between, template_pose
 from cnos_runtime.pose.config import MaskRules, PoseConfig
 from cnos_runtime.pose.estimate import estimate_pose
-from cnos_runtime.pose.masks import verified_masks
-from cnos_runtime.pose.models import mask_box
-from cnos_runtime.pose.refine import perturbed, rotation_from_vector
-from cnos_runtime.pose.render import Window, load_mesh
+from cnos_runtime.pose.masks import duplicates, regions_of, verified_masks, weight
+from cnos_runtime.pose.models import box_size_and_centre, load_mesh, mask_box
+from cnos_runtime.pose.refine import perturbed, rotation_from_vector, verify
 
 
 @pytest.fixture(scope="module")
@@ -80,6 +83,46 @@ def test_depth_pose_is_recovered(model, seed):
     assert np.linalg.norm(coarse.t - t0) < 0.15 * t0[2]
 
 
+def test_an_object_turned_in_the_image_plane_is_recovered_with_depth(model):
+    """Turned 90 degrees about the viewing axis from the nearest template: the in-plane turns of the
+    hypotheses find it."""
+    rng = np.random.default_rng(21)
+    R_view, t0 = pose_near_view(model, rng, 11)
+    spin = rotation_from_vector(t0 / np.linalg.norm(t0) * np.pi / 2)
+    R0 = spin @ R_view
+    depth, mask = scene(model, R0, t0)
+    crop, box = crop_of(mask)
+    views = oracle_views(model, R_view)  # the descriptor sees the view, not the turn
+    estimate = estimate_pose(model, views, crop, box, K, SHAPE, depth)
+    assert rotation_angle(estimate.R, R0) < 3.0 and np.linalg.norm(estimate.t - t0) < 3.0
+
+
+def test_hypotheses_turn_about_the_ray_through_the_box_centre(model):
+    box = [150, 90, 210, 170]
+    poses = hypotheses(model, [3, 8], K, box, turns=4)
+    assert len(poses) == 8
+    centre = ray(K, ((box[0] + box[2] - 1) / 2, (box[1] + box[3] - 1) / 2))
+    for view in range(2):
+        first_R, first_t = poses[4 * view]
+        for turn in range(1, 4):
+            spin = rotation_from_vector(centre * np.pi / 2 * turn)
+            np.testing.assert_allclose(poses[4 * view + turn][0], spin @ first_R, atol=1e-9)
+            np.testing.assert_allclose(poses[4 * view + turn][1], spin @ first_t, atol=1e-6)
+
+
+def test_choose_lets_the_descriptor_decide_between_poses_that_verify_alike(model):
+    """Two candidates at the rotations of templates 2 and 9: within the tie the one whose template the
+    descriptor ranks higher wins; a clearly better score wins whatever the ranking."""
+    box = [150, 90, 210, 170]
+    size, centre = box_size_and_centre(box)
+    rotations = [template_pose(model, view, K, size, centre)[0] for view in (2, 9)]
+    prefer_9 = np.array([9, 5, 2] + [v for v in range(len(model.rotations)) if v not in (9, 5, 2)])
+    prefer_2 = np.array([2, 9] + [v for v in range(len(model.rotations)) if v not in (2, 9)])
+    assert choose([0.95, 0.94], rotations, model, prefer_9, K, box) == 1
+    assert choose([0.95, 0.94], rotations, model, prefer_2, K, box) == 0
+    assert choose([0.95, 0.80], rotations, model, prefer_9, K, box) == 0
+
+
 @pytest.mark.parametrize("seed", range(3))
 def test_rgb_pose_is_recovered(model, seed):
     rng = np.random.default_rng(10 + seed)
@@ -126,6 +169,49 @@ def test_partial_mask_grows_and_merged_mask_splits(model):
     np.testing.assert_allclose(centres, sorted([t0[0], t1[0]]), atol=5.0)
 
 
+def test_two_partial_proposals_grow_into_duplicates_and_one_is_suppressed(model):
+    """The left and the right part of one instance both grow to its silhouette: the second is a duplicate of the
+    first (mask IoU >= duplicate_iou, same object) and is dropped; another object's mask there is kept."""
+    rng = np.random.default_rng(11)
+    R0, t0 = pose_near_view(model, rng, 3)
+    depth, mask = scene(model, R0, t0)
+    middle = int(np.median(np.nonzero(mask)[1]))
+    grown = []
+    for part in (mask & (np.arange(SHAPE[1]) >= middle - 4), mask & (np.arange(SHAPE[1]) < middle + 4)):
+        crop, box = crop_of(part)
+        estimate = estimate_pose(model, oracle_views(model, R0), crop, box, K, SHAPE, depth)
+        [output] = verified_masks(crop, box, estimate, None, MaskRules())
+        grown.append(output)
+    regions = regions_of(grown + grown[:1], SHAPE)
+    full = [regions.full(index).numpy() for index in range(2)]
+    assert (full[0] & full[1]).sum() / (full[0] | full[1]).sum() > 0.9  # both became the whole instance
+    dropped = duplicates(regions, torch.tensor([1, 1, 2]), MaskRules().duplicate_iou)
+    assert dropped.tolist() == [False, True, False]
+    assert not duplicates(regions, torch.tensor([1, 1, 2]), 1.01).any()
+
+
+def test_a_sliver_of_a_posed_model_is_down_weighted(model):
+    """A pose that covers a small patch and agrees with the depth, but whose silhouette is far larger than the
+    patch (a piece of the table under a flat object), weighs the score down more than a pose that fits."""
+    rng = np.random.default_rng(3)
+    R0, t0 = pose_near_view(model, rng, 9)
+    depth, mask = scene(model, R0, t0)
+    views = oracle_views(model, R0)
+    crop, box = crop_of(mask)
+    whole = estimate_pose(model, views, crop, box, K, SHAPE, depth)
+    ys, xs = np.nonzero(mask)
+    patch = mask & (np.abs(np.arange(SHAPE[0])[:, None] - np.median(ys)) < 4) \
+        & (np.abs(np.arange(SHAPE[1])[None] - np.median(xs)) < 4)
+    window = whole.verification.window  # step 1: the full-resolution check of the whole mask's pose
+    check = verify(model, whole.R, whole.t, K, window, window.sample(patch), window.sample(depth),
+                   0.05 * model.diameter)
+    sliver = dataclasses.replace(whole, verification=check)
+    rules = MaskRules()
+    assert sliver.verification.coverage > 0.95 and sliver.verification.agreement > 0.9
+    assert weight(whole, rules) > 0.9
+    assert weight(sliver, rules) < rules.floor + 0.1
+
+
 def test_perturbed_zero_is_identity(model):
     R, t = model.rotations[2], model.translations[2]
     R1, t1 = perturbed(model, R, t, np.zeros(6))
@@ -145,5 +231,7 @@ def test_bad_model_file_is_named(tmp_path):
 def test_config_is_checked():
     with pytest.raises(CnosError, match="hypotheses"):
         PoseConfig(hypotheses=0)
+    with pytest.raises(CnosError, match="turns"):
+        PoseConfig(turns=0)
     with pytest.raises(CnosError, match="depth_tolerance"):
         PoseConfig(depth_tolerance=2.0)
