@@ -54,6 +54,9 @@ def add_segmenter_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--verify", action="store_true",
                         help="with --pose: the posed model fixes the masks (grows partial ones, splits merged "
                              "ones) and weights the scores")
+    parser.add_argument("--pose-objects", type=int, default=1, metavar="N",
+                        help="with --pose: pose each detection as its N most similar objects and relabel it where "
+                             "another object's pose verifies clearly better (about N times the pose time)")
 
 
 def segmenter_recipe(args: argparse.Namespace, proposer_config=None) -> SegmenterRecipe:
@@ -79,16 +82,19 @@ def with_pose(args: argparse.Namespace, segmenter: Segmenter, bank: Bank) -> Seg
         from ..pose.config import PoseConfig
         from ..pose.stage import PoseStage
 
-        segmenter.pose = PoseStage.for_bank(bank, segmenter.descriptor, PoseConfig(verify=args.verify))
+        config = PoseConfig(verify=args.verify, objects=args.pose_objects)
+        segmenter.pose = PoseStage.for_bank(bank, segmenter.descriptor, config)
     return segmenter
 
 
 def check_pose_arguments(args: argparse.Namespace) -> None:
-    """--verify needs --pose."""
-    if args.verify and not args.pose:
-        from ..errors import CnosError
+    """--verify and --pose-objects need --pose; --pose-objects is >= 1."""
+    from ..errors import CnosError
 
-        raise CnosError("--verify needs --pose: the masks are verified by the posed model")
+    if (args.verify or args.pose_objects != 1) and not args.pose:
+        raise CnosError("--verify and --pose-objects need --pose: they act on the posed models")
+    if args.pose_objects < 1:
+        raise CnosError(f"--pose-objects must be >= 1, got {args.pose_objects}")
 
 
 def overlay_from_args(args: argparse.Namespace) -> OverlayConfig:

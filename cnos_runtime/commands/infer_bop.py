@@ -95,7 +95,8 @@ def checkpoint_settings(args: argparse.Namespace) -> dict:
     built = flattened(dataset_recipe(args, layout).settings())
     settings = {"dataset": str(Path(args.dataset).resolve()), "split": args.split, "targets": args.targets,
                 "bank": str(bank), "bank_size": stat.st_size, "bank_mtime_ns": stat.st_mtime_ns,
-                "descriptor": args.descriptor, "sensor": args.sensor, "pose": args.pose, "verify": args.verify, **built,
+                "descriptor": args.descriptor, "sensor": args.sensor, "pose": args.pose, "verify": args.verify,
+                "pose_objects": args.pose_objects, **built,
                 "overlays": None if args.vis is None else dataclasses.asdict(overlay_from_args(args))}
     return json.loads(json.dumps(settings))  # as read back from settings.json (tuples are lists there)
 

@@ -1,14 +1,18 @@
 """`cnos segment --pose` and `cnos infer-bop --pose` through the CLI on a synthetic asymmetric object: the poses
 land on the entries and in BOP's pose CSV; bad input is a one-line error with nothing written."""
 
+import argparse
 import json
+import types
 
 import numpy as np
 import pytest
 from helpers.pose_synthetic import K, look_at, rotation_angle, scene, shaded, synthetic_model, write_pose_pack
 from PIL import Image
 
+from cnos_runtime.bank import load_bank
 from cnos_runtime.cli import main
+from cnos_runtime.commands.common import with_pose
 from cnos_runtime.pose.refine import rotation_from_vector
 from cnos_runtime.pose_results import read_pose_results
 
@@ -96,8 +100,20 @@ def test_pose_needs_the_camera_and_verify_needs_pose(rgbd, bank_file, capsys):
     assert "--pose needs the camera intrinsics" in capsys.readouterr().err
     assert main(["segment", str(rgbd / "image.png"), "--bank", str(bank_file), "--proposals", "classical",
                  "--out", str(rgbd / "out" / "results.json"), "--verify"]) == 1
-    assert "--verify needs --pose" in capsys.readouterr().err
+    assert "--verify and --pose-objects need --pose" in capsys.readouterr().err
+    assert main(["segment", str(rgbd / "image.png"), "--bank", str(bank_file), "--proposals", "classical",
+                 "--out", str(rgbd / "out" / "results.json"), "--pose-objects", "2"]) == 1
+    assert "--verify and --pose-objects need --pose" in capsys.readouterr().err
+    assert segment(rgbd, bank_file, "--camera", str(rgbd / "camera.json"), "--pose-objects", "0") == 1
+    assert "--pose-objects must be >= 1, got 0" in capsys.readouterr().err
     assert not (rgbd / "out").exists()
+
+
+def test_pose_objects_reaches_the_pose_stage(bank_file):
+    segmenter = types.SimpleNamespace(descriptor=None, pose=None)
+    args = argparse.Namespace(pose=True, verify=True, pose_objects=2)
+    assert with_pose(args, segmenter, load_bank(bank_file)) is segmenter
+    assert segmenter.pose.config.objects == 2 and segmenter.pose.config.verify
 
 
 @pytest.mark.parametrize("damage, message", [("model", "no triangles"), ("pack", "template pack")])
