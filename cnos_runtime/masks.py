@@ -53,12 +53,25 @@ class MaskRegions:
         computed only around each mask."""
         if tuple(masks.shape[1:]) == tuple(size):
             return cls.from_masks(masks, size)
-        crops, offsets = [], []
+        crops, corners = [], []
         for mask in masks.bool():
-            crop, offset = upsample_region(mask, (int(size[0]), int(size[1])))
-            crops.append(crop)
-            offsets.append(offset)
-        return cls(crops, torch.tensor(offsets, dtype=torch.int64).reshape(-1, 4), (int(size[0]), int(size[1])))
+            crop, (x1, y1, _, _) = tight_crop(mask)
+            crops.append(crop.numpy())
+            corners.append((y1, x1))
+        return cls.from_small_crops(crops, corners, tuple(masks.shape[1:]), size)
+
+    @classmethod
+    def from_small_crops(cls, crops: Sequence[np.ndarray | torch.Tensor], corners: Sequence[tuple[int, int]],
+                         small_size: tuple[int, ...], size: tuple[int, ...]) -> MaskRegions:
+        """Masks of an image of `small_size` (h, w), each given as a bool crop with its (top, left) corner,
+        resampled to `size` (H, W) exactly as `masks_to_size` resamples the full masks, computed only around
+        each crop."""
+        size = (int(size[0]), int(size[1]))
+        rows, cols = _Taps.of(size[0], int(small_size[0])), _Taps.of(size[1], int(small_size[1]))
+        regions = [upsample_crop(np.asarray(crop, dtype=bool), int(top), int(left), rows, cols)
+                   for crop, (top, left) in zip(crops, corners, strict=True)]
+        return cls([crop for crop, _ in regions],
+                   torch.tensor([offset for _, offset in regions], dtype=torch.int64).reshape(-1, 4), size)
 
     @classmethod
     def cat(cls, parts: Sequence[MaskRegions]) -> MaskRegions:
@@ -169,52 +182,64 @@ def tight_crop(mask: torch.Tensor) -> tuple[torch.Tensor, list[int]]:
     return mask[y1:y2, x1:x2].clone(), [x1, y1, x2, y2]
 
 
-def _source_taps(out_size: int, in_size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """torch's bilinear (align_corners=False) source rows of each output row: i0, i1 and the weight of i1."""
-    scale = torch.tensor(in_size / out_size, dtype=torch.float32)
-    source = ((torch.arange(out_size, dtype=torch.float32) + 0.5) * scale - 0.5).clamp_(min=0)
-    i0 = source.long()
-    i1 = torch.where(i0 < in_size - 1, i0 + 1, i0)
-    return i0, i1, source - i0.float()
+@dataclass(frozen=True)
+class _Taps:
+    """torch's bilinear (align_corners=False) source rows of each output row: i0, i1, the weight of i1 and of
+    i0 (float32, as torch computes them)."""
+
+    i0: np.ndarray
+    i1: np.ndarray
+    weight: np.ndarray
+    rest: np.ndarray
+
+    @classmethod
+    def of(cls, out_size: int, in_size: int) -> _Taps:
+        scale = torch.tensor(in_size / out_size, dtype=torch.float32)
+        source = ((torch.arange(out_size, dtype=torch.float32) + 0.5) * scale - 0.5).clamp_(min=0)
+        i0 = source.long()
+        i1 = torch.where(i0 < in_size - 1, i0 + 1, i0)
+        weight = source - i0.float()
+        return cls(i0.numpy(), i1.numpy(), weight.numpy(), (1 - weight).numpy())
+
+    def span(self, first: int, last: int) -> tuple[int, int]:
+        """The output range [start, stop) whose taps touch source rows first..last (empty when downsampling
+        skips them all): both taps are non-decreasing and i1 <= i0 + 1, so it is where i1 >= first and
+        i0 <= last."""
+        start = int(np.searchsorted(self.i1, first))
+        return start, max(start, int(np.searchsorted(self.i0, last, side="right")))
 
 
-def _span(i0: torch.Tensor, i1: torch.Tensor, first: int, last: int) -> tuple[int, int]:
-    """The output range [start, stop) whose taps touch source rows first..last (empty when downsampling
-    skips them all)."""
-    touched = torch.nonzero(((i0 >= first) & (i0 <= last)) | ((i1 >= first) & (i1 <= last))).flatten()
-    return (int(touched[0]), int(touched[-1]) + 1) if len(touched) else (0, 0)
-
-
-def upsample_region(mask: torch.Tensor, size: tuple[int, int], rows_at_once: int = 512):
-    """A bool mask [h, w] resampled to `size` as masks_to_size does (bilinear, > 0.5), computed only where it
-    can be set: (crop bool [y2 - y1, x2 - x1], [x1, y1, x2, y2]) of the tight box in the large mask."""
-    (height, width), (h, w) = size, mask.shape
-    rows, cols = torch.nonzero(mask.any(dim=1)).flatten(), torch.nonzero(mask.any(dim=0)).flatten()
-    if len(rows) == 0:
-        return torch.zeros((0, 0), dtype=torch.bool), [0, 0, 0, 0]
-    r0, r1, ry = _source_taps(height, h)
-    c0, c1, rx = _source_taps(width, w)
-    y_start, y_stop = _span(r0, r1, int(rows[0]), int(rows[-1]))
-    x_start, x_stop = _span(c0, c1, int(cols[0]), int(cols[-1]))
+def upsample_crop(crop: np.ndarray, top: int, left: int, rows: _Taps, cols: _Taps, rows_at_once: int = 512):
+    """A bool mask given as its crop at (top, left) of a small image, resampled as masks_to_size does
+    (bilinear in float32, > 0.5) with the taps of the two sides, computed only where it can be set:
+    (crop bool tensor [y2 - y1, x2 - x1], [x1, y1, x2, y2]) of the tight box in the large mask."""
+    empty = torch.zeros((0, 0), dtype=torch.bool), [0, 0, 0, 0]
+    filled_rows, filled_cols = np.flatnonzero(crop.any(axis=1)), np.flatnonzero(crop.any(axis=0))
+    if len(filled_rows) == 0:
+        return empty
+    y_start, y_stop = rows.span(top + int(filled_rows[0]), top + int(filled_rows[-1]))
+    x_start, x_stop = cols.span(left + int(filled_cols[0]), left + int(filled_cols[-1]))
     if y_start == y_stop or x_start == x_stop:
-        return torch.zeros((0, 0), dtype=torch.bool), [0, 0, 0, 0]
-    source = mask.float()
-    c0, c1, rx = c0[x_start:x_stop], c1[x_start:x_stop], rx[x_start:x_stop]
+        return empty
+    # the taps of those outputs reach at most one source row / column beyond the set ones: zeros around
+    source = np.pad(crop.astype(np.float32), 1)
+    c0, c1 = cols.i0[x_start:x_stop] - (left - 1), cols.i1[x_start:x_stop] - (left - 1)
+    wx, rest_x = cols.weight[x_start:x_stop], cols.rest[x_start:x_stop]
     parts = []
-    for top in range(y_start, y_stop, rows_at_once):
-        bottom = min(top + rows_at_once, y_stop)
-        upper, lower = source[r0[top:bottom]], source[r1[top:bottom]]
-        weight = ry[top:bottom, None]
-        upper = (1 - rx) * upper[:, c0] + rx * upper[:, c1]
-        lower = (1 - rx) * lower[:, c0] + rx * lower[:, c1]
-        parts.append((1 - weight) * upper + weight * lower > 0.5)
-    region = torch.cat(parts)
-    inside_rows, inside_cols = torch.nonzero(region.any(dim=1)).flatten(), torch.nonzero(region.any(dim=0)).flatten()
+    for first in range(y_start, y_stop, rows_at_once):
+        last = min(first + rows_at_once, y_stop)
+        upper, lower = source[rows.i0[first:last] - (top - 1)], source[rows.i1[first:last] - (top - 1)]
+        upper = rest_x * upper[:, c0] + wx * upper[:, c1]
+        lower = rest_x * lower[:, c0] + wx * lower[:, c1]
+        parts.append(rows.rest[first:last, None] * upper + rows.weight[first:last, None] * lower > 0.5)
+    region = np.concatenate(parts)
+    inside_rows, inside_cols = np.flatnonzero(region.any(axis=1)), np.flatnonzero(region.any(axis=0))
     if len(inside_rows) == 0:
-        return torch.zeros((0, 0), dtype=torch.bool), [0, 0, 0, 0]
+        return empty
     ys, ye = int(inside_rows[0]), int(inside_rows[-1]) + 1
     xs, xe = int(inside_cols[0]), int(inside_cols[-1]) + 1
-    return region[ys:ye, xs:xe].clone(), [x_start + xs, y_start + ys, x_start + xe, y_start + ye]
+    return (torch.from_numpy(np.ascontiguousarray(region[ys:ye, xs:xe])),
+            [x_start + xs, y_start + ys, x_start + xe, y_start + ye])
 
 
 def mask_areas(masks: torch.Tensor, chunk: int = 16) -> torch.Tensor:

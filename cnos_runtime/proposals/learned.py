@@ -239,7 +239,7 @@ class LearnedProposer:
     def __call__(self, image: np.ndarray, **context: Any) -> Proposals:
         import torch
 
-        from ..masks import Proposals
+        from ..masks import MaskRegions, Proposals
 
         check_image(image)
         size = image.shape[:2]
@@ -252,8 +252,9 @@ class LearnedProposer:
             regions = decode(maps, resized[-1], self.config)
             if not regions:
                 return Proposals.empty(size)
-            masks = torch.from_numpy(np.stack([region.full(shape) for region in regions]))
-            return Proposals.from_small_masks(masks, torch.tensor([region.score for region in regions]), size)
+            crops = MaskRegions.from_small_crops([region.crop for region in regions],
+                                                 [(region.top, region.left) for region in regions], shape, size)
+            return Proposals.of_regions(crops, torch.tensor([region.score for region in regions]))
         finally:
             torch.set_num_threads(threads)
 

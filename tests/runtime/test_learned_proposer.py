@@ -11,7 +11,9 @@ import pytest
 import torch
 
 from cnos_runtime.errors import CnosError
+from cnos_runtime.masks import Proposals, masks_to_size
 from cnos_runtime.proposals import build_proposer, learned
+from cnos_runtime.proposals.base import resize_to_width
 from cnos_runtime.proposals.learned import LearnedConfig, decode, load_proposer_net
 from cnos_runtime.train_proposer.data import interior_distance, targets
 from cnos_runtime.train_proposer.evaluate import average_precision
@@ -70,6 +72,22 @@ def test_inference_gives_valid_proposals_in_time():
     assert (boxes[:, 3] <= 240).all() and (boxes[:, 2] > boxes[:, 0]).all()
     assert ((proposals.scores >= 0) & (proposals.scores <= 1)).all()
     assert (proposals.regions.areas() > 0).all()
+
+
+def test_proposals_upsampled_from_the_crops_equal_those_of_the_full_size_masks():
+    config = LearnedConfig(widths=(160, 320))
+    proposer = build_proposer("learned", config=config)
+    image, _ = shapes_image(5, (240, 320))
+    proposals = proposer(image)
+    shape = (120, 160)
+    maps = [learned.predict(proposer.net, resize_to_width(image, width), shape) for width in config.widths]
+    regions = decode(maps, image, config)
+    full = torch.from_numpy(np.stack(masks_of(regions, shape)))
+    expected = Proposals.from_masks(masks_to_size(full, (240, 320)), torch.tensor([r.score for r in regions]))
+    assert len(proposals) == len(expected) >= 3
+    assert torch.equal(proposals.boxes, expected.boxes) and torch.equal(proposals.scores, expected.scores)
+    for index in range(len(expected)):
+        assert torch.equal(proposals.regions.full(index), expected.regions.full(index))
 
 
 def masks_of(regions, shape):

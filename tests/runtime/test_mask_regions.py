@@ -35,6 +35,27 @@ def test_small_masks_are_upsampled_exactly_as_masks_to_size(size):
         assert torch.equal(proposals.regions.full(index), expected.regions.full(index))
 
 
+@pytest.mark.parametrize("size", [(480, 640), (100, 133), (20, 25)])
+def test_crops_with_empty_margins_at_the_image_border_are_upsampled_as_their_full_masks(size):
+    small = blob_masks(8, 48, 64, seed=4)
+    small[0, :, :] = False
+    small[0, 40:, 50:] = True  # in the bottom-right corner
+    small[1, :3, :5] = True  # in the top-left corner
+    # each crop is its mask's box grown by up to 3 empty rows and columns, clipped to the image
+    corners = []
+    crops = []
+    for index, mask in enumerate(small):
+        rows, cols = torch.nonzero(mask.any(dim=1)).flatten(), torch.nonzero(mask.any(dim=0)).flatten()
+        top, left = max(0, int(rows[0]) - index % 4), max(0, int(cols[0]) - index % 3)
+        crops.append(mask[top:int(rows[-1]) + 1 + index % 2, left:int(cols[-1]) + 1].numpy())
+        corners.append((top, left))
+    expected = MaskRegions.from_masks(masks_to_size(small, size))
+    regions = MaskRegions.from_small_crops(crops, corners, (48, 64), size)
+    assert torch.equal(regions.offsets, expected.offsets) and regions.size == size
+    for index in range(len(expected)):
+        assert torch.equal(regions.full(index), expected.full(index))
+
+
 def test_a_thin_mask_that_downsampling_skips_is_dropped_as_masks_to_size_drops_it():
     small = torch.zeros(2, 480, 640, dtype=torch.bool)
     small[0, 198:202, 100:300] = True  # rows 198-201: a 72-row output samples rows 196-197 and 202-203
