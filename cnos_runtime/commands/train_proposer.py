@@ -1,10 +1,13 @@
 """Train the class-agnostic `learned` proposer on datasets rendered by cnos-render-scene.
 
     cnos train-proposer DATA [DATA ...] --out RUN [--steps 3000] [--resume]
+    cnos train-proposer DATA [DATA ...] --out RUN --objectness [--images N]
 
 DATA: folders holding rendered datasets (searched for render_info.json; see scripts/proposer_data.py for the
 procedural training scenes). RUN gets checkpoint.pt, log.jsonl, loss_curve.png and, at the end,
 proposer_lite0.safetensors with proposer_lite0.json. Ctrl-C saves a checkpoint; --resume continues from it.
+--objectness trains the proposals' objectness score instead, on the candidates the network (the shipped one,
+or --weights) decodes from the training images: RUN gets proposer_objectness.safetensors and .json.
 """
 
 from __future__ import annotations
@@ -36,6 +39,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true", help="continue from RUN/checkpoint.pt")
     parser.add_argument("--export-checkpoint", action="store_true",
                         help="only write RUN/checkpoint.pt's weights as RUN/proposer_lite0.safetensors")
+    parser.add_argument("--objectness", action="store_true",
+                        help="train the objectness score of the proposals (train_proposer/objectness.py)")
+    parser.add_argument("--images", type=int, default=0, help="with --objectness: training images (0: all)")
+    parser.add_argument("--weights", type=Path, help="with --objectness: the network (default: the shipped one)")
     parser.add_argument("--verbose", action="store_true", help="show the full trace on errors")
 
 
@@ -44,6 +51,15 @@ def run(args: argparse.Namespace) -> int:
 
     if args.export_checkpoint:
         print(export_checkpoint(args.out))
+        return 0
+    if args.objectness:
+        from ..train_proposer.objectness import ObjectnessConfig, train_objectness
+
+        figures = train_objectness(args.data, args.out, ObjectnessConfig(images=args.images, val_every=args.val_every,
+                                                                         seed=args.seed), args.weights)
+        print(f"{args.out / 'proposer_objectness.safetensors'}: validation mask AP50 heuristic "
+              f"{figures['val_heuristic_ap50']:.3f} -> objectness {figures['val_objectness_ap50']:.3f}, recall50 "
+              f"{figures['val_heuristic_recall50']:.3f} -> {figures['val_objectness_recall50']:.3f}")
         return 0
 
     config = TrainConfig(steps=args.steps, minutes=args.minutes, batch=args.batch, lr=args.lr, cache=args.cache,

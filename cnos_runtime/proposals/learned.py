@@ -6,9 +6,11 @@ image at a few widths (objects of any size meet the training renders' scale at o
 cut deep-watershed style: at each interior level, the connected components above it seed a watershed of the
 distance map inside the foreground; every region at every level and scale is a candidate (a hierarchy, as
 SAM's automatic generator gives several granularities), and so is the union of two nearby regions of similar
-colour (an object cut in two by its texture or by an occluder). Candidates are de-duplicated by mask IoU.
-A region's score is its mean foreground probability times its peak interior distance. The weights ship with the package
-(`proposals/weights/`, sha256 in `weights.SHIPPED`); nothing is downloaded.
+colour (an object cut in two by its texture or by an occluder). Candidates are ranked, de-duplicated by
+mask IoU and capped. A region's heuristic score is its mean foreground probability times its peak interior
+distance; with `LearnedConfig.objectness` the learned objectness model (`objectness.py`) scores it from
+that and a few more numbers of the maps. The weights ship with the package (`proposals/weights/`, sha256 in
+`weights.SHIPPED`); nothing is downloaded.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import numpy as np
 from ..errors import CnosError
 from ..stages import StageSpec
 from .base import Proposer, check_image, resize_to_width
+from .objectness import Objectness, region_features
 
 if TYPE_CHECKING:
     from ..masks import Proposals
@@ -48,6 +51,8 @@ class LearnedConfig:
     min_area_fraction / max_area_fraction: candidates outside these fractions of the image are dropped.
     dedupe_iou: a candidate whose mask IoU with a better one reaches this is dropped.
     threads: torch CPU threads for the network (1 is fastest on a loaded machine).
+    objectness: rank (and score) the candidates by the learned objectness model instead of the heuristic
+        score (`objectness.py`, weights shipped beside the network's).
     """
 
     widths: tuple[int, ...] = (320, 480, 640)
@@ -62,6 +67,7 @@ class LearnedConfig:
     max_proposals: int = 200
     dedupe_iou: float = 0.75
     threads: int = 1
+    objectness: bool = False
 
     def __post_init__(self):
         if not self.widths or min(self.widths) < MULTIPLE or self.max_proposals < 1 or self.merge_gap < 0:
@@ -115,12 +121,14 @@ def predict(net: ProposerNet, image: np.ndarray, size: tuple[int, int] | None = 
 
 @dataclass
 class Region:
-    """A candidate mask kept as its crop: `crop` bool at rows `top`.., columns `left`.."""
+    """A candidate mask kept as its crop: `crop` bool at rows `top`.., columns `left`..; `features`: its
+    `objectness.FEATURES`."""
 
     score: float
     top: int
     left: int
     crop: np.ndarray
+    features: np.ndarray | None = None
 
     def __post_init__(self):
         self.area = int(self.crop.sum())
@@ -152,9 +160,9 @@ class Region:
 
 
 def _level_regions(foreground: np.ndarray, interior: np.ndarray, inside: np.ndarray, level: float,
-                   area_range: tuple[float, float]) -> list[Region]:
+                   area_range: tuple[float, float], scale: float) -> list[Region]:
     """The watershed regions of the interior map seeded by its components above `level` (at level 0: the
-    foreground's components)."""
+    foreground's components), with their features."""
     from scipy import ndimage
     from skimage.segmentation import watershed
 
@@ -167,8 +175,8 @@ def _level_regions(foreground: np.ndarray, interior: np.ndarray, inside: np.ndar
         crop = labels[rows, cols] == label
         pixels = int(crop.sum())
         if area_range[0] <= pixels <= area_range[1]:
-            score = float(foreground[rows, cols][crop].mean() * interior[rows, cols][crop].max())
-            regions.append(Region(score, rows.start, cols.start, crop))
+            features = region_features(crop, rows.start, cols.start, foreground, interior, level, scale, False)
+            regions.append(Region(float(features[0]), rows.start, cols.start, crop, features))
     return regions
 
 
@@ -178,8 +186,10 @@ def _colour_histogram(lab: np.ndarray, region: Region, bins: int = 8) -> np.ndar
     return histogram / histogram.sum()
 
 
-def _merges(regions: list[Region], lab: np.ndarray, config: LearnedConfig, max_area: float) -> list[Region]:
-    """Unions of region pairs within `merge_gap` pixels of each other and of similar colour."""
+def _merges(regions: list[Region], lab: np.ndarray, maps: tuple[np.ndarray, np.ndarray], config: LearnedConfig,
+            max_area: float, level: float, scale: float) -> list[Region]:
+    """Unions of region pairs within `merge_gap` pixels of each other and of similar colour, with their
+    features."""
     import cv2
 
     gap = config.merge_gap
@@ -192,31 +202,42 @@ def _merges(regions: list[Region], lab: np.ndarray, config: LearnedConfig, max_a
         a, b = regions[i], regions[j]
         if (a.area + b.area <= max_area and np.minimum(histograms[i], histograms[j]).sum() >= config.merge_colour
                 and grown[i].overlap(b)):
-            merged.append(a.union(b, config.merge_penalty * min(a.score, b.score)))
+            union = a.union(b, config.merge_penalty * min(a.score, b.score))
+            union.features = region_features(union.crop, union.top, union.left, *maps, level, scale, True)
+            union.features[0] = union.score
+            merged.append(union)
     return merged
 
 
-def decode(maps: list[tuple[np.ndarray, np.ndarray]], image: np.ndarray, config: LearnedConfig) -> list[Region]:
-    """Candidate regions, best first, from (foreground, interior) probability maps of one size (one pair per
-    scale) and the image (any size; its colours decide the merges)."""
+def candidates(maps: list[tuple[np.ndarray, np.ndarray]], image: np.ndarray, config: LearnedConfig,
+               scales: list[float] | None = None) -> list[Region]:
+    """Every candidate region, with its features, from (foreground, interior) probability maps of one size
+    (one pair per scale; `scales`: each one's width over the largest, default 1) and the image (any size;
+    its colours decide the merges)."""
     import cv2
 
     shape = maps[0][0].shape
     area = shape[0] * shape[1]
     area_range = (config.min_area_fraction * area, config.max_area_fraction * area)
     lab = cv2.cvtColor(cv2.resize(image, (shape[1], shape[0]), interpolation=cv2.INTER_AREA), cv2.COLOR_RGB2LAB)
-    candidates: list[Region] = []
-    for foreground, interior in maps:
+    found: list[Region] = []
+    for (foreground, interior), scale in zip(maps, scales or [1.0] * len(maps), strict=True):
         inside = foreground > config.foreground
         for level in (0.0, *config.levels):
-            regions = _level_regions(foreground, interior, inside, level, area_range)
-            candidates += regions
+            regions = _level_regions(foreground, interior, inside, level, area_range, scale)
+            found += regions
             if level in config.merge_levels:
-                candidates += _merges(regions, lab, config, area_range[1])
-    candidates.sort(key=lambda region: -region.score)
+                found += _merges(regions, lab, (foreground, interior), config, area_range[1], level, scale)
+    return found
+
+
+def select(regions: list[Region], config: LearnedConfig) -> list[Region]:
+    """The regions best score first, less those whose mask IoU with a better one reaches `dedupe_iou`, at
+    most `max_proposals`."""
+    regions = sorted(regions, key=lambda region: -region.score)
     kept: list[Region] = []
     boxes = np.zeros((config.max_proposals, 5))  # top, bottom, left, right, area of the kept regions
-    for candidate in candidates:
+    for candidate in regions:
         k = boxes[:len(kept)]
         # mask IoU can reach dedupe_iou only where the boxes meet and the areas are within that ratio
         near = np.nonzero((k[:, 0] < candidate.bottom) & (k[:, 1] > candidate.top) & (k[:, 2] < candidate.right)
@@ -230,11 +251,38 @@ def decode(maps: list[tuple[np.ndarray, np.ndarray]], image: np.ndarray, config:
     return kept
 
 
+def decode(maps: list[tuple[np.ndarray, np.ndarray]], image: np.ndarray, config: LearnedConfig,
+           scales: list[float] | None = None, objectness: Objectness | None = None) -> list[Region]:
+    """The proposals' regions, best first: `candidates` scored by `objectness` (when given), then `select`."""
+    regions = candidates(maps, image, config, scales)
+    if objectness is not None and regions:
+        for region, score in zip(regions, objectness(np.stack([r.features for r in regions])), strict=True):
+            region.score = float(score)
+    return select(regions, config)
+
+
 class LearnedProposer:
     needs_depth = False
 
-    def __init__(self, net: ProposerNet, weights_sha256: str, config: LearnedConfig):
-        self.net, self.weights_sha256, self.config = net, weights_sha256, config
+    def __init__(self, net: ProposerNet, weights_sha256: str, config: LearnedConfig,
+                 objectness: Objectness | None = None):
+        self.net, self.weights_sha256, self.config, self.objectness = net, weights_sha256, config, objectness
+
+    def maps(self, image: np.ndarray) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[float], np.ndarray]:
+        """The network's (foreground, interior) maps at every width, brought to the largest one's output size
+        (half its resolution), each width over the largest, and the image at the largest width."""
+        import torch
+
+        widths = sorted(self.config.widths)
+        resized = [resize_to_width(image, width) for width in widths]
+        shape = ((resized[-1].shape[0] + 1) // 2, (resized[-1].shape[1] + 1) // 2)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(self.config.threads)
+        try:
+            return [predict(self.net, scaled, shape) for scaled in resized], [w / widths[-1] for w in widths], \
+                resized[-1]
+        finally:
+            torch.set_num_threads(threads)
 
     def __call__(self, image: np.ndarray, **context: Any) -> Proposals:
         import torch
@@ -243,13 +291,12 @@ class LearnedProposer:
 
         check_image(image)
         size = image.shape[:2]
-        resized = [resize_to_width(image, width) for width in sorted(self.config.widths)]
-        shape = ((resized[-1].shape[0] + 1) // 2, (resized[-1].shape[1] + 1) // 2)
+        maps, scales, largest = self.maps(image)
+        shape = maps[0][0].shape
         threads = torch.get_num_threads()
-        torch.set_num_threads(self.config.threads)  # also for the masks' upsampling (small torch ops)
+        torch.set_num_threads(self.config.threads)
         try:
-            maps = [predict(self.net, scaled, shape) for scaled in resized]
-            regions = decode(maps, resized[-1], self.config)
+            regions = decode(maps, largest, self.config, scales, self.objectness)
             if not regions:
                 return Proposals.empty(size)
             crops = MaskRegions.from_small_crops([region.crop for region in regions],
@@ -261,8 +308,9 @@ class LearnedProposer:
 
 def build_learned_proposer(weights=None, device: str = "cpu", config: LearnedConfig | None = None) -> Proposer:
     """The shipped learned proposer (or `weights`, a safetensors file of the same network) on `device`."""
+    config = config or LearnedConfig()
     net, digest = load_proposer_net(weights)
-    return LearnedProposer(net.to(device), digest, config or LearnedConfig())
+    return LearnedProposer(net.to(device), digest, config, Objectness.load() if config.objectness else None)
 
 
 SPEC = StageSpec(name="learned", build=build_learned_proposer, config=LearnedConfig)
