@@ -10,9 +10,10 @@
   cluttered.toml): box and mask recall at IoU 0.5 of the instances at least 10 % visible.
 
 Each line gives proposals per image and the median seconds per image (wall and CPU) with the load average;
-the machine may be shared. Usage:
+the machine may be shared. `--objectness off,on` runs the learned proposer without and with its objectness
+score (rows `learned` and `learned+objectness`; default: as LearnedConfig has it). Usage:
     python benchmarks/proposer_recall.py [--proposers classical,learned] [--tables lmo,photos,rendered]
-        [--rendered DIR ...] [--limit N]
+        [--rendered DIR ...] [--limit N] [--objectness off,on]
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from scipy import ndimage  # noqa: E402
 
 from cnos_runtime.preprocess import proposal_image  # noqa: E402
 from cnos_runtime.proposals import build_proposer  # noqa: E402
+from cnos_runtime.proposals.learned import LearnedConfig  # noqa: E402
 from cnos_runtime.train_proposer.evaluate import average_precision, box_iou, mask_iou  # noqa: E402
 
 REAL = REPO.parent / "shared" / "data" / "real"
@@ -152,9 +154,19 @@ def main() -> int:
     parser.add_argument("--rendered", type=Path, nargs="*", default=[])
     parser.add_argument("--limit", type=int, help="images per dataset (default all)")
     parser.add_argument("--weights", help="learned proposer weights (default: the shipped ones)")
+    parser.add_argument("--objectness", help="learned: off, on or off,on (default: LearnedConfig's)")
     args = parser.parse_args()
-    proposers = {name: build_proposer(name, weights=args.weights if name == "learned" else None)
-                 for name in args.proposers.split(",")}
+    proposers = {}
+    for name in args.proposers.split(","):
+        if name != "learned":
+            proposers[name] = build_proposer(name)
+            continue
+        for setting in (args.objectness or ("on" if LearnedConfig().objectness else "off")).split(","):
+            if setting not in ("on", "off"):
+                raise SystemExit(f"--objectness: on or off, got {setting!r}")
+            label = "learned+objectness" if setting == "on" else "learned"
+            proposers[label] = build_proposer(name, weights=args.weights,
+                                              config=LearnedConfig(objectness=setting == "on"))
     tables = args.tables.split(",")
     if "lmo" in tables:
         lmo_table(proposers, args.limit)

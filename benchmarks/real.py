@@ -21,10 +21,11 @@
 
 Proposers are looked up by name in the registry (`--proposers`, default every one of classical, rgbd,
 rgbd+classical and learned that is registered); those needing depth run on the LINEMOD photo only.
+`--objectness on|off` sets the learned proposer's `LearnedConfig.objectness` (default: the config's).
 Packs and banks are cached in WORK (default `.bench/real`, git-ignored); results JSON and the figures
 (real-PARTS-PROPOSERS-tuple(SCORERS).json) go there too.
 Usage: python benchmarks/real.py [--work DIR] [--parts lmo,photos] [--images 20] [--views 42]
-       [--proposers classical,learned] [--scorings cnos,sam6d,sam6d+] [--report-only]
+       [--proposers classical,learned] [--scorings cnos,sam6d,sam6d+] [--report-only] [--objectness on|off]
 """
 
 from __future__ import annotations
@@ -61,6 +62,7 @@ from cnos_runtime.pack import load_pack  # noqa: E402
 from cnos_runtime.preprocess import proposal_image  # noqa: E402
 from cnos_runtime.proposals import PROPOSERS, build_proposer  # noqa: E402
 from cnos_runtime.proposals.filter import filter_proposals  # noqa: E402
+from cnos_runtime.proposals.learned import LearnedConfig  # noqa: E402
 from cnos_runtime.results import detection_entries, write_results_atomic  # noqa: E402
 from cnos_runtime.scoring import SCORERS  # noqa: E402
 from cnos_runtime.segmenter import Segmenter  # noqa: E402
@@ -167,16 +169,24 @@ class SharedForward:
         return self.with_patches(batch)[0]
 
 
-def run_key(proposer_name: str, views: int, scorings: list[str]) -> str:
+def make_proposer(name: str, objectness: bool):
+    """The named proposer; the learned one with its objectness score on or off."""
+    return build_proposer(name, config=LearnedConfig(objectness=objectness)) if name == "learned" else \
+        build_proposer(name)
+
+
+def run_key(proposer_name: str, views: int, scorings: list[str], objectness: bool = False) -> str:
     """A digest of what one proposer's LM-O figures depend on besides the images: the proposer's module and
-    weights, the proposal filter, the scoring package, the views and scorings (a changed proposer starts a
-    new checkpoint)."""
+    weights (and for the learned one whether its objectness score is on), the proposal filter, the scoring
+    package, the views and scorings (a changed proposer starts a new checkpoint)."""
     spec = PROPOSERS[proposer_name]
     files = [Path(inspect.getsourcefile(spec.build) or ""), REPO / "cnos_runtime" / "proposals" / "filter.py"]
     files += sorted((REPO / "cnos_runtime" / "scoring").glob("*.py"))
     if proposer_name == "learned":
         files += sorted((REPO / "cnos_runtime" / "proposals" / "weights").iterdir())
-    digest = hashlib.sha256(json.dumps([proposer_name, views, scorings]).encode())
+    digest = hashlib.sha256(json.dumps([proposer_name, views, scorings]
+                                       + (["objectness"] if proposer_name == "learned" and objectness else []))
+                            .encode())
     for path in files:
         digest.update(path.read_bytes())
     return digest.hexdigest()[:12]
@@ -271,11 +281,12 @@ def lmo_part(work: Path, args, descriptor) -> list[dict]:
     shared = SharedForward(descriptor)
     proposers = [name for name in args.proposers if name not in DEPTH_PROPOSERS]
     checkpoints = {name: work / f"lmo-{name.replace('+', 'plus')}-{args.views}-"
-                             f"{run_key(name, args.views, args.scorings)}.jsonl" for name in proposers}
+                             f"{run_key(name, args.views, args.scorings, args.objectness)}.jsonl"
+                   for name in proposers}
     done = {name: read_checkpoint(path) for name, path in checkpoints.items()}
     todo = [im_id for im_id in im_ids if any(im_id not in done[name] for name in proposers)]
     if todo and not args.report_only:
-        built = {name: build_proposer(name) for name in proposers}
+        built = {name: make_proposer(name, args.objectness) for name in proposers}
         segmenters = {name: {scoring: Segmenter(bank, Replay({}), shared, segmenter_config(scoring))
                              for scoring in args.scorings} for name in proposers}
         for im_id in tqdm(todo, desc="LM-O images", unit="image"):
@@ -330,7 +341,7 @@ def photos_part(work: Path, args, descriptor) -> list[dict]:
         for proposer_name in args.proposers:
             if proposer_name in DEPTH_PROPOSERS and depth is None:
                 continue
-            proposer = build_proposer(proposer_name)
+            proposer = make_proposer(proposer_name, args.objectness)
             best = 0.0
             for scoring in args.scorings:
                 segmenter = Segmenter(bank, proposer, descriptor, segmenter_config(scoring))
@@ -388,7 +399,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--scorings", default=",".join(tuple(SCORERS)))
     parser.add_argument("--report-only", action="store_true",
                         help="LM-O: the figures of the images already in the checkpoints, computing nothing new")
+    parser.add_argument("--objectness", choices=("on", "off"),
+                        help="the learned proposer's objectness score (default: LearnedConfig's)")
     args = parser.parse_args(argv)
+    args.objectness = LearnedConfig().objectness if args.objectness is None else args.objectness == "on"
     args.proposers, args.scorings = args.proposers.split(","), args.scorings.split(",")
     unknown = [p for p in args.proposers if p not in PROPOSERS] + [s for s in args.scorings if s not in tuple(SCORERS)]
     if unknown:
@@ -399,7 +413,9 @@ def main(argv: list[str] | None = None) -> None:
     parts = args.parts.split(",")
     lmo_rows = lmo_part(args.work, args, descriptor) if "lmo" in parts and LMO.is_dir() else []
     photo_rows = photos_part(args.work, args, descriptor) if "photos" in parts else []
-    name = f"real-{'-'.join(parts)}-{'-'.join(args.proposers)}-{'-'.join(args.scorings)}.json".replace("+", "plus")
+    variant = "-objectness" if args.objectness and "learned" in args.proposers else ""
+    name = (f"real-{'-'.join(parts)}-{'-'.join(args.proposers)}{variant}-{'-'.join(args.scorings)}.json"
+            .replace("+", "plus"))
     bop_io.save_json_atomic(args.work / name, {"lmo": lmo_rows, "photos": photo_rows,
                                                        "args": {k: str(v) for k, v in vars(args).items()}})
     print_tables(lmo_rows, photo_rows)

@@ -1,0 +1,116 @@
+"""The learned proposer's objectness score: candidate features, labels, the model's fit, round trip and use."""
+
+import numpy as np
+import pytest
+import torch
+
+from cnos_runtime.errors import CnosError
+from cnos_runtime.proposals.learned import LearnedConfig, Region, candidates, decode
+from cnos_runtime.proposals.objectness import FEATURES, Objectness, region_features
+from cnos_runtime.train_proposer.data import interior_distance
+from cnos_runtime.train_proposer.objectness import ObjectnessConfig, best_ious, export, fit
+
+
+def two_objects():
+    labels = np.zeros((60, 90), np.uint8)
+    labels[10:40, 10:40] = 1
+    labels[15:50, 55:85] = 2
+    return labels, (labels > 0).astype(np.float32), interior_distance(labels)
+
+
+def test_a_region_cut_through_an_object_shows_it_in_its_border_and_ring_features():
+    labels, foreground, interior = two_objects()
+    whole = region_features(labels[10:40, 10:40] == 1, 10, 10, foreground, interior, 0.0, 1.0, False)
+    half = region_features(labels[10:40, 10:25] == 1, 10, 10, foreground, interior, 0.0, 0.5, True)
+    column = dict(zip(FEATURES, range(len(FEATURES)), strict=True))
+    assert whole.shape == (len(FEATURES),) and np.isfinite(whole).all()
+    assert whole[column["border_interior"]] < 0.15 < half[column["border_interior"]]
+    assert whole[column["ring_foreground"]] == 0.0 and half[column["ring_foreground"]] > 0.3
+    assert whole[column["fill"]] == 1.0 and half[column["merged"]] == 1.0 and half[column["scale"]] == 0.5
+    assert whole[column["log_area"]] == pytest.approx(np.log(900 / 5400))
+    at_edge = region_features(np.ones((5, 5), bool), 0, 85, foreground, interior, 0.1, 1.0, False)
+    assert at_edge[column["at_image_border"]] == 1.0 and whole[column["at_image_border"]] == 0.0
+
+
+def test_every_candidate_has_its_features_and_the_heuristic_score_first():
+    labels, foreground, interior = two_objects()
+    found = candidates([(foreground, interior)], np.full((60, 90, 3), 128, np.uint8),
+                       LearnedConfig(min_area_fraction=0.01))
+    assert len(found) >= 2
+    for region in found:
+        assert region.features.shape == (len(FEATURES),) and region.features[0] == pytest.approx(region.score)
+
+
+def test_candidates_are_labelled_with_their_best_instance_iou():
+    labels, _, _ = two_objects()
+    whole = Region(0.5, 10, 10, np.ones((30, 30), bool))
+    half = Region(0.5, 10, 10, np.ones((30, 15), bool))
+    straddling = Region(0.5, 15, 30, np.ones((10, 40), bool))  # 100 px of object 1, 150 of object 2
+    assert best_ious([whole, half, straddling], labels) == pytest.approx([1.0, 0.5, 150 / (400 + 1050 - 150)])
+    assert (best_ious([whole], np.zeros_like(labels)) == 0).all()
+
+
+def test_the_model_learns_the_iou_from_features_and_round_trips(tmp_path):
+    rng = np.random.default_rng(0)
+    features = rng.normal(size=(2000, len(FEATURES))).astype(np.float32)
+    ious = 1 / (1 + np.exp(-(2 * features[:, 4] - features[:, 1])))
+    model = fit(features, ious, ObjectnessConfig(steps=300, hidden=8))
+    predicted = model(features)
+    assert ((predicted > 0) & (predicted < 1)).all()
+    assert np.corrcoef(predicted, ious)[0, 1] > 0.95
+    path = export(model, tmp_path, {"command": "test"})
+    loaded = Objectness.load(path)
+    assert np.allclose(loaded(features), predicted, atol=1e-6)
+    # the learned score ranks (and scores) the decoded regions
+    labels, foreground, interior = two_objects()
+    image = np.full((60, 90, 3), 128, np.uint8)
+    regions = decode([(foreground, interior)], image, LearnedConfig(min_area_fraction=0.01), objectness=loaded)
+    scores = [region.score for region in regions]
+    assert scores == sorted(scores, reverse=True)
+    assert scores == pytest.approx(loaded(np.stack([r.features for r in regions])).tolist(), abs=1e-6)
+
+
+def test_broken_objectness_weights_are_refused(tmp_path):
+    with pytest.raises(CnosError, match="not found"):
+        Objectness.load(tmp_path / "missing.safetensors")
+    truncated = tmp_path / "truncated.safetensors"
+    truncated.write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{}")
+    with pytest.raises(CnosError, match="truncated.safetensors: not objectness weights"):
+        Objectness.load(truncated)
+    rng = np.random.default_rng(1)
+    model = fit(rng.normal(size=(50, len(FEATURES))).astype(np.float32), rng.random(50), ObjectnessConfig(steps=2))
+    state = model.state()
+    narrow = Objectness(**{**state, "w1": state["w1"][:, :3], "mean": state["mean"][:3], "std": state["std"][:3]})
+    with pytest.raises(CnosError, match="for 3 features"):
+        Objectness.load(export(narrow, tmp_path, {}))
+
+
+def test_the_shipped_objectness_weights_load_with_their_sha256_and_tampered_ones_are_refused(tmp_path, monkeypatch):
+    from cnos_runtime.proposals import objectness
+    from cnos_runtime.weights import SHIPPED, sha256_file
+
+    assert sha256_file(objectness.WEIGHTS_FILE) == SHIPPED[objectness.WEIGHTS_FILE.name]
+    assert objectness.WEIGHTS_FILE.with_suffix(".json").is_file()
+    model = Objectness.load()
+    assert model.w1.shape[1] == len(FEATURES)
+    tampered = tmp_path / objectness.WEIGHTS_FILE.name
+    tampered.write_bytes(objectness.WEIGHTS_FILE.read_bytes()[:-4] + b"\x00\x00\x80\x3f")
+    monkeypatch.setattr(objectness, "WEIGHTS_FILE", tampered)
+    with pytest.raises(CnosError, match="is not the shipped weights"):
+        Objectness.load()
+
+
+def test_the_learned_proposer_ranks_by_the_shipped_objectness_when_asked():
+    from cnos_runtime.proposals import build_proposer
+
+    rng = np.random.default_rng(2)
+    image = (rng.random((240, 320, 3)) * 40 + 100).astype(np.uint8)
+    image[40:120, 50:150] = (200, 40, 40)
+    image[130:200, 180:290] = (40, 60, 200)
+    off = build_proposer("learned", config=LearnedConfig(widths=(160, 320)))
+    on = build_proposer("learned", config=LearnedConfig(widths=(160, 320), objectness=True))
+    plain, scored = off(image), on(image)
+    assert len(scored) >= 1 and on.objectness is not None and off.objectness is None
+    scores = scored.scores.tolist()
+    assert scores == sorted(scores, reverse=True) and all(0 < s < 1 for s in scores)
+    assert not torch.equal(plain.scores, scored.scores)
