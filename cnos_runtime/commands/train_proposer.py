@@ -42,6 +42,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--objectness", action="store_true",
                         help="train the objectness score of the proposals (train_proposer/objectness.py)")
     parser.add_argument("--images", type=int, default=0, help="with --objectness: training images (0: all)")
+    parser.add_argument("--mosaics", type=int, default=100,
+                        help="with --objectness: 2x2 mosaics of training images added to them")
     parser.add_argument("--weights", type=Path, help="with --objectness: the network (default: the shipped one)")
     parser.add_argument("--verbose", action="store_true", help="show the full trace on errors")
 
@@ -55,8 +57,8 @@ def run(args: argparse.Namespace) -> int:
     if args.objectness:
         from ..train_proposer.objectness import ObjectnessConfig, train_objectness
 
-        figures = train_objectness(args.data, args.out, ObjectnessConfig(images=args.images, val_every=args.val_every,
-                                                                         seed=args.seed), args.weights)
+        config = ObjectnessConfig(images=args.images, mosaics=args.mosaics, val_every=args.val_every, seed=args.seed)
+        figures = train_objectness(args.data, args.out, config, args.weights)
         print(f"{args.out / 'proposer_objectness.safetensors'}: validation mask AP50 heuristic "
               f"{figures['val_heuristic_ap50']:.3f} -> objectness {figures['val_objectness_ap50']:.3f}, recall50 "
               f"{figures['val_heuristic_recall50']:.3f} -> {figures['val_objectness_recall50']:.3f}")

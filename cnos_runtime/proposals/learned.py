@@ -160,9 +160,9 @@ class Region:
 
 
 def _level_regions(foreground: np.ndarray, interior: np.ndarray, inside: np.ndarray, level: float,
-                   area_range: tuple[float, float], scale: float) -> list[Region]:
+                   area_range: tuple[float, float], scale: float, describe: bool) -> list[Region]:
     """The watershed regions of the interior map seeded by its components above `level` (at level 0: the
-    foreground's components), with their features."""
+    foreground's components), with their features if `describe`."""
     from scipy import ndimage
     from skimage.segmentation import watershed
 
@@ -175,8 +175,10 @@ def _level_regions(foreground: np.ndarray, interior: np.ndarray, inside: np.ndar
         crop = labels[rows, cols] == label
         pixels = int(crop.sum())
         if area_range[0] <= pixels <= area_range[1]:
-            features = region_features(crop, rows.start, cols.start, foreground, interior, level, scale, False)
-            regions.append(Region(float(features[0]), rows.start, cols.start, crop, features))
+            score = float(foreground[rows, cols][crop].mean() * interior[rows, cols][crop].max())
+            features = (region_features(crop, rows.start, cols.start, foreground, interior, score, level, scale, False)
+                        if describe else None)
+            regions.append(Region(score, rows.start, cols.start, crop, features))
     return regions
 
 
@@ -187,9 +189,9 @@ def _colour_histogram(lab: np.ndarray, region: Region, bins: int = 8) -> np.ndar
 
 
 def _merges(regions: list[Region], lab: np.ndarray, maps: tuple[np.ndarray, np.ndarray], config: LearnedConfig,
-            max_area: float, level: float, scale: float) -> list[Region]:
+            max_area: float, level: float, scale: float, describe: bool) -> list[Region]:
     """Unions of region pairs within `merge_gap` pixels of each other and of similar colour, with their
-    features."""
+    features if `describe`."""
     import cv2
 
     gap = config.merge_gap
@@ -203,17 +205,18 @@ def _merges(regions: list[Region], lab: np.ndarray, maps: tuple[np.ndarray, np.n
         if (a.area + b.area <= max_area and np.minimum(histograms[i], histograms[j]).sum() >= config.merge_colour
                 and grown[i].overlap(b)):
             union = a.union(b, config.merge_penalty * min(a.score, b.score))
-            union.features = region_features(union.crop, union.top, union.left, *maps, level, scale, True)
-            union.features[0] = union.score
+            if describe:
+                union.features = region_features(union.crop, union.top, union.left, *maps, union.score, level,
+                                                 scale, True)
             merged.append(union)
     return merged
 
 
 def candidates(maps: list[tuple[np.ndarray, np.ndarray]], image: np.ndarray, config: LearnedConfig,
-               scales: list[float] | None = None) -> list[Region]:
-    """Every candidate region, with its features, from (foreground, interior) probability maps of one size
-    (one pair per scale; `scales`: each one's width over the largest, default 1) and the image (any size;
-    its colours decide the merges)."""
+               scales: list[float] | None = None, describe: bool = True) -> list[Region]:
+    """Every candidate region, with its features if `describe`, from (foreground, interior) probability
+    maps of one size (one pair per scale; `scales`: each one's width over the largest, default 1) and the
+    image (any size; its colours decide the merges)."""
     import cv2
 
     shape = maps[0][0].shape
@@ -224,10 +227,11 @@ def candidates(maps: list[tuple[np.ndarray, np.ndarray]], image: np.ndarray, con
     for (foreground, interior), scale in zip(maps, scales or [1.0] * len(maps), strict=True):
         inside = foreground > config.foreground
         for level in (0.0, *config.levels):
-            regions = _level_regions(foreground, interior, inside, level, area_range, scale)
+            regions = _level_regions(foreground, interior, inside, level, area_range, scale, describe)
             found += regions
             if level in config.merge_levels:
-                found += _merges(regions, lab, (foreground, interior), config, area_range[1], level, scale)
+                found += _merges(regions, lab, (foreground, interior), config, area_range[1], level, scale,
+                                 describe)
     return found
 
 
@@ -254,7 +258,7 @@ def select(regions: list[Region], config: LearnedConfig) -> list[Region]:
 def decode(maps: list[tuple[np.ndarray, np.ndarray]], image: np.ndarray, config: LearnedConfig,
            scales: list[float] | None = None, objectness: Objectness | None = None) -> list[Region]:
     """The proposals' regions, best first: `candidates` scored by `objectness` (when given), then `select`."""
-    regions = candidates(maps, image, config, scales)
+    regions = candidates(maps, image, config, scales, describe=objectness is not None)
     if objectness is not None and regions:
         for region, score in zip(regions, objectness(np.stack([r.features for r in regions])), strict=True):
             region.score = float(score)

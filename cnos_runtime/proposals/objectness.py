@@ -28,28 +28,27 @@ _BORDER_KERNEL = np.ones((3, 3), np.uint8)
 
 
 def region_features(crop: np.ndarray, top: int, left: int, foreground: np.ndarray, interior: np.ndarray,
-                    level: float, scale: float, merged: bool) -> np.ndarray:
-    """The FEATURES (float32) of the bool `crop` at (top, left) of the probability maps `foreground` and
-    `interior` (of one size); `scale`: the width the maps came from over the largest width."""
+                    score: float, level: float, scale: float, merged: bool) -> np.ndarray:
+    """The FEATURES (float32) of the bool `crop` at (top, left) of the float32 probability maps `foreground`
+    and `interior` (of one size), its heuristic `score`; `scale`: the width the maps came from over the
+    largest width."""
     height, width = foreground.shape
-    bottom, right = top + crop.shape[0], left + crop.shape[1]
-    fg, inner = foreground[top:bottom, left:right][crop], interior[top:bottom, left:right][crop]
-    mask = crop.astype(np.uint8)
-    border = crop & (cv2.erode(mask, _BORDER_KERNEL, borderType=cv2.BORDER_CONSTANT, borderValue=0) == 0)
-    # the ring just outside: the window grown by RING pixels (clipped to the maps), dilated, less the region
+    rows, cols = crop.shape
+    bottom, right = top + rows, left + cols
+    # the window grown by RING pixels (clipped to the maps) holds the region, its border and the ring outside
     t, b, lft, r = max(0, top - RING), min(height, bottom + RING), max(0, left - RING), min(width, right + RING)
-    grown = np.zeros((b - t, r - lft), np.uint8)
-    grown[top - t:top - t + crop.shape[0], left - lft:left - lft + crop.shape[1]] = mask
-    ring = (cv2.dilate(grown, _RING_KERNEL) > 0) & (grown == 0)
-    ring_fg, ring_inner = foreground[t:b, lft:r][ring], interior[t:b, lft:r][ring]
-    area = len(fg)
-    foreground_mean, interior_peak = float(fg.mean()), float(inner.max())
+    mask = np.zeros((b - t, r - lft), np.uint8)
+    mask[top - t:top - t + rows, left - lft:left - lft + cols] = crop
+    fg, inner = foreground[t:b, lft:r], interior[t:b, lft:r]
+    inside = mask[top - t:top - t + rows, left - lft:left - lft + cols]
+    border = cv2.subtract(inside, cv2.erode(inside, _BORDER_KERNEL, borderType=cv2.BORDER_CONSTANT, borderValue=0))
+    ring = cv2.subtract(cv2.dilate(mask, _RING_KERNEL), mask)
+    in_window = inner[top - t:top - t + rows, left - lft:left - lft + cols]
+    area = cv2.countNonZero(inside)
     return np.array([
-        foreground_mean * interior_peak, foreground_mean, interior_peak, float(inner.mean()),
-        float(interior[top:bottom, left:right][border].mean()),
-        float(ring_fg.mean()) if len(ring_fg) else 0.0, float(ring_inner.mean()) if len(ring_inner) else 0.0,
-        level, scale, np.log(area / (height * width)), area / crop.size,
-        abs(np.log(crop.shape[0] / crop.shape[1])), float(merged),
+        score, cv2.mean(fg, mask)[0], cv2.minMaxLoc(in_window, inside)[1], cv2.mean(inner, mask)[0],
+        cv2.mean(in_window, border)[0], cv2.mean(fg, ring)[0], cv2.mean(inner, ring)[0],
+        level, scale, np.log(area / (height * width)), area / crop.size, abs(np.log(rows / cols)), float(merged),
         float(top == 0 or left == 0 or bottom == height or right == width),
     ], np.float32)
 

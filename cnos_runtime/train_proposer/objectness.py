@@ -1,10 +1,12 @@
 """Train the learned proposer's objectness score on the training renders' own candidates.
 
-Each training image (the training split of `split_records`, sensor effects drawn at random as in training)
-goes through the shipped network and the decoder at the proposer's own widths; every candidate region's
-features (`proposals.objectness.FEATURES`) are paired with its IoU with the best-matching ground-truth
-visible mask (at the maps' resolution). The candidates are cached in OUT/candidates_{train,val}.npz (a
-rerun reuses them). A two-layer MLP (seeded, full-batch AdamW) learns the IoU (binary cross-entropy on the
+Each training sample goes through the shipped network and the decoder at the proposer's own widths; every
+candidate region's features (`proposals.objectness.FEATURES`) are paired with its IoU with the
+best-matching ground-truth visible mask (at the maps' resolution). A sample is a training image (the
+training split of `split_records`) or a 2x2 mosaic of four (objects at half the size, four times as many:
+real photos such as LM-O's show smaller objects than the renders), with sensor effects drawn at random as
+in training. The candidates are cached in OUT/candidates_{train,val}-DIGEST.npz (a rerun with the same
+settings reuses them). A two-layer MLP (seeded, full-batch AdamW) learns the IoU (binary cross-entropy on the
 soft target). On the validation images the decoded proposals (dedupe and cap as at inference) are scored
 with the heuristic and with the learned score: mask AP50 and recall50 of each. OUT gets
 proposer_objectness.safetensors and proposer_objectness.json (how it was made, the validation figures).
@@ -12,6 +14,7 @@ proposer_objectness.safetensors and proposer_objectness.json (how it was made, t
 
 from __future__ import annotations
 
+import hashlib
 import json
 import sys
 from dataclasses import asdict, dataclass, replace
@@ -27,7 +30,7 @@ from ..errors import CnosError
 from ..proposals.learned import LearnedConfig, LearnedProposer, Region, candidates, load_proposer_net, select
 from ..proposals.objectness import FEATURES, Objectness
 from .augment import sensor_augment
-from .data import load_labelled
+from .data import LabelledImage, load_labelled
 from .evaluate import average_precision
 from .train import _git_commit, split_records
 
@@ -36,9 +39,11 @@ WEIGHTS_NAME = "proposer_objectness"
 
 @dataclass(frozen=True)
 class ObjectnessConfig:
-    """images / val_images: training / validation images used (0: all); augment: draw sensor effects on them."""
+    """images / val_images: training / validation images used (0: all); mosaics: 2x2 mosaics of training
+    images added; augment: draw sensor effects on the samples."""
 
     images: int = 0
+    mosaics: int = 100  # 2x2 mosaics of random training images, besides the images
     val_images: int = 30
     val_every: int = 10
     hidden: int = 32
@@ -73,16 +78,35 @@ def image_candidates(proposer: LearnedProposer, rgb: np.ndarray, labels: np.ndar
     return regions, features, best_ious(regions, small)
 
 
-def collect(proposer: LearnedProposer, records: list, rng: np.random.Generator, augment: bool, path: Path,
+def mosaic(images: list[LabelledImage]) -> LabelledImage:
+    """Four labelled images (resized to the first one's size) as one 2x2 mosaic, instances renumbered."""
+    height, width = images[0].labels.shape
+    rgb = np.zeros((2 * height, 2 * width, 3), np.uint8)
+    labels = np.zeros((2 * height, 2 * width), np.uint8)
+    offset = 0
+    for index, image in enumerate(images):
+        top, left = index // 2 * height, index % 2 * width
+        rgb[top:top + height, left:left + width] = cv2.resize(image.rgb, (width, height))
+        part = cv2.resize(image.labels, (width, height), interpolation=cv2.INTER_NEAREST)
+        labels[top:top + height, left:left + width] = np.where(part > 0, part.astype(np.int64) + offset, 0)
+        offset += int(part.max())
+    if offset > 255:
+        raise CnosError(f"mosaic: {offset} instances do not fit a uint8 label map")
+    return LabelledImage(rgb, labels)
+
+
+def collect(proposer: LearnedProposer, samples: list[list], rng: np.random.Generator, augment: bool, path: Path,
             keep_regions: bool = False) -> dict:
-    """The candidates of `records` (cached in `path`); with `keep_regions`, also each image's regions (not
-    cached: the validation's proposals are decoded from them)."""
+    """The candidates of `samples` (each a list of one image record, or four for a mosaic; cached in
+    `path`); with `keep_regions`, also each sample's regions (not cached: the validation's proposals are
+    decoded from them)."""
     if path.is_file() and not keep_regions:
         with np.load(path) as cached:
             return {key: cached[key] for key in cached.files}
     features, ious, image_ids, regions = [], [], [], []
-    for index, (rgb_file, _, masks) in enumerate(tqdm(records, desc=f"candidates ({path.stem})", unit="image")):
-        image = load_labelled(rgb_file, masks)
+    for index, sample in enumerate(tqdm(samples, desc=f"candidates ({path.stem})", unit="sample")):
+        parts = [load_labelled(rgb_file, masks) for rgb_file, _, masks in sample]
+        image = parts[0] if len(parts) == 1 else mosaic(parts)
         rgb = sensor_augment(image.rgb, rng) if augment else image.rgb
         found, f, iou = image_candidates(proposer, rgb, image.labels)
         features.append(f)
@@ -158,10 +182,15 @@ def train_objectness(roots: list[Path], out: Path, config: ObjectnessConfig, wei
     net, digest = load_proposer_net(weights)
     learned = LearnedConfig()
     proposer = LearnedProposer(net, digest, learned)
-    print(f"{len(train_records)} training and {len(val_records)} validation images", file=sys.stderr)
-    train_data = collect(proposer, train_records, rng, config.augment, out / "candidates_train.npz")
-    val_data = collect(proposer, val_records, np.random.default_rng(config.seed + 1), config.augment,
-                       out / "candidates_val.npz", keep_regions=True)
+    samples = [[record] for record in train_records] + [
+        [split.train[i] for i in rng.choice(len(split.train), 4, replace=False)] for _ in range(config.mosaics)]
+    print(f"{len(train_records)} training images and {config.mosaics} mosaics, {len(val_records)} validation "
+          "images", file=sys.stderr)
+    key = hashlib.sha256(json.dumps([digest, asdict(config), [str(r[0]) for s in samples for r in s]]).encode())
+    train_data = collect(proposer, samples, rng, config.augment,
+                         out / f"candidates_train-{key.hexdigest()[:8]}.npz")
+    val_data = collect(proposer, [[record] for record in val_records], np.random.default_rng(config.seed + 1),
+                       config.augment, out / "candidates_val.npz", keep_regions=True)
     model = fit(train_data["features"], train_data["ious"], config)
     with torch.no_grad():
         val_loss = float(torch.nn.functional.binary_cross_entropy(
@@ -173,7 +202,8 @@ def train_objectness(roots: list[Path], out: Path, config: ObjectnessConfig, wei
                "val_candidates": len(val_data["ious"])}
     export(model, out, {"command": " ".join(sys.argv), "commit": _git_commit(), "config": asdict(config),
                         "proposer_weights_sha256": digest, "features": list(FEATURES),
-                        "train_images": len(train_records), "val_images": len(val_records), **figures})
+                        "train_images": len(train_records), "train_mosaics": config.mosaics,
+                        "val_images": len(val_records), **figures})
     return figures
 
 

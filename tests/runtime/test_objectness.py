@@ -20,15 +20,18 @@ def two_objects():
 
 def test_a_region_cut_through_an_object_shows_it_in_its_border_and_ring_features():
     labels, foreground, interior = two_objects()
-    whole = region_features(labels[10:40, 10:40] == 1, 10, 10, foreground, interior, 0.0, 1.0, False)
-    half = region_features(labels[10:40, 10:25] == 1, 10, 10, foreground, interior, 0.0, 0.5, True)
+    whole = region_features(labels[10:40, 10:40] == 1, 10, 10, foreground, interior, 0.5, 0.0, 1.0, False)
+    half = region_features(labels[10:40, 10:25] == 1, 10, 10, foreground, interior, 0.4, 0.0, 0.5, True)
     column = dict(zip(FEATURES, range(len(FEATURES)), strict=True))
-    assert whole.shape == (len(FEATURES),) and np.isfinite(whole).all()
+    assert whole.shape == (len(FEATURES),) and np.isfinite(whole).all() and whole[0] == 0.5
+    assert whole[column["foreground_mean"]] == pytest.approx(1.0) == half[column["foreground_mean"]]
+    assert whole[column["interior_peak"]] == pytest.approx(interior[10:40, 10:40].max())
+    assert whole[column["interior_mean"]] == pytest.approx(interior[10:40, 10:40].mean(), rel=1e-5)
     assert whole[column["border_interior"]] < 0.15 < half[column["border_interior"]]
     assert whole[column["ring_foreground"]] == 0.0 and half[column["ring_foreground"]] > 0.3
     assert whole[column["fill"]] == 1.0 and half[column["merged"]] == 1.0 and half[column["scale"]] == 0.5
     assert whole[column["log_area"]] == pytest.approx(np.log(900 / 5400))
-    at_edge = region_features(np.ones((5, 5), bool), 0, 85, foreground, interior, 0.1, 1.0, False)
+    at_edge = region_features(np.ones((5, 5), bool), 0, 85, foreground, interior, 0.3, 0.1, 1.0, False)
     assert at_edge[column["at_image_border"]] == 1.0 and whole[column["at_image_border"]] == 0.0
 
 
@@ -114,3 +117,19 @@ def test_the_learned_proposer_ranks_by_the_shipped_objectness_when_asked():
     scores = scored.scores.tolist()
     assert scores == sorted(scores, reverse=True) and all(0 < s < 1 for s in scores)
     assert not torch.equal(plain.scores, scored.scores)
+
+
+def test_a_mosaic_keeps_every_instance_at_half_size_with_its_own_label():
+    from cnos_runtime.train_proposer.data import LabelledImage
+    from cnos_runtime.train_proposer.objectness import mosaic
+
+    parts = []
+    for index in range(4):
+        labels = np.zeros((40, 60), np.uint8)
+        labels[5:25, 10:30] = 1
+        labels[28:36, 40:56] = 2 if index % 2 else 0
+        parts.append(LabelledImage(np.full((40, 60, 3), 50 * index, np.uint8), labels))
+    tiled = mosaic(parts)
+    assert tiled.rgb.shape == (80, 120, 3) and tiled.labels.shape == (80, 120)
+    assert sorted(np.unique(tiled.labels)) == list(range(7))  # 1 + 2 + 1 + 2 instances and the background
+    assert (tiled.labels[45:65, 70:90] == 5).all() and (tiled.rgb[40:, 60:] == 150).all()
