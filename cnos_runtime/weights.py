@@ -42,7 +42,7 @@ PINNED_PICKLES = {checkpoint.sha256: checkpoint.filename for checkpoint in CHECK
 # cnos_runtime/proposals/weights/ holds them, with a JSON of how each was made beside it.
 SHIPPED = {
     "proposer_lite0.safetensors": "8d51f10e4c806d0a953ea9ea0587320028cc3573b66ca40158f44b85572182aa",
-    "proposer_objectness.safetensors": "beab19bce2697d4c56890ef62e72125d40307bc09edd223c40751739008b9ebf",
+    "proposer_objectness.safetensors": "60c31684bc73e0e8792458b5ca8db5fd8790f68f7ae98ca8a738ed567334f491",
 }
 
 
