@@ -69,13 +69,14 @@ def best_ious(regions: list[Region], labels: np.ndarray) -> np.ndarray:
 
 
 def image_candidates(proposer: LearnedProposer, rgb: np.ndarray, labels: np.ndarray):
-    """(candidate regions, their features [N, F], their best IoUs [N]) of one labelled image."""
+    """(candidate regions, their features [N, F], their best IoUs [N], the labels at the maps' size) of one
+    labelled image."""
     maps, scales, largest = proposer.maps(rgb)
     regions = candidates(maps, largest, proposer.config, scales)
     shape = maps[0][0].shape
     small = cv2.resize(labels, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
     features = np.stack([r.features for r in regions]) if regions else np.zeros((0, len(FEATURES)), np.float32)
-    return regions, features, best_ious(regions, small)
+    return regions, features, best_ious(regions, small), small
 
 
 def mosaic(images: list[LabelledImage]) -> LabelledImage:
@@ -108,12 +109,12 @@ def collect(proposer: LearnedProposer, samples: list[list], rng: np.random.Gener
         parts = [load_labelled(rgb_file, masks) for rgb_file, _, masks in sample]
         image = parts[0] if len(parts) == 1 else mosaic(parts)
         rgb = sensor_augment(image.rgb, rng) if augment else image.rgb
-        found, f, iou = image_candidates(proposer, rgb, image.labels)
+        found, f, iou, small = image_candidates(proposer, rgb, image.labels)
         features.append(f)
         ious.append(iou)
         image_ids.append(np.full(len(iou), index))
         if keep_regions:
-            regions.append((found, image.labels))
+            regions.append((found, small))
     data = {"features": np.concatenate(features).astype(np.float32), "ious": np.concatenate(ious),
             "images": np.concatenate(image_ids)}
     with atomic_path(path, suffix=".npz") as temp:
@@ -183,7 +184,8 @@ def train_objectness(roots: list[Path], out: Path, config: ObjectnessConfig, wei
     learned = LearnedConfig()
     proposer = LearnedProposer(net, digest, learned)
     samples = [[record] for record in train_records] + [
-        [split.train[i] for i in rng.choice(len(split.train), 4, replace=False)] for _ in range(config.mosaics)]
+        [split.train[i] for i in rng.choice(len(split.train), 4, replace=len(split.train) < 4)]
+        for _ in range(config.mosaics)]
     print(f"{len(train_records)} training images and {config.mosaics} mosaics, {len(val_records)} validation "
           "images", file=sys.stderr)
     key = hashlib.sha256(json.dumps([digest, asdict(config), [str(r[0]) for s in samples for r in s]]).encode())

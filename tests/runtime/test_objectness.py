@@ -133,3 +133,42 @@ def test_a_mosaic_keeps_every_instance_at_half_size_with_its_own_label():
     assert tiled.rgb.shape == (80, 120, 3) and tiled.labels.shape == (80, 120)
     assert sorted(np.unique(tiled.labels)) == list(range(7))  # 1 + 2 + 1 + 2 instances and the background
     assert (tiled.labels[45:65, 70:90] == 5).all() and (tiled.rgb[40:, 60:] == 150).all()
+
+
+def test_training_collects_labelled_candidates_and_exports_a_loadable_model(tmp_path):
+    import json
+
+    import cv2
+
+    from cnos_runtime.train_proposer.objectness import train_objectness
+
+    rng = np.random.default_rng(3)
+    for index in range(2):  # two tiny rendered-like datasets: the second is the validation split
+        scene = tmp_path / "data" / f"scene_{index}" / "train_pbr" / "000000"
+        (scene / "rgb").mkdir(parents=True)
+        (scene / "mask_visib").mkdir()
+        gts = {}
+        for im_id in range(2):
+            image = (rng.random((96, 128, 3)) * 40 + 100).astype(np.uint8)
+            boxes = [(10, 10, 50, 45), (60, 40, 110, 85)]
+            for gt_id, (x1, y1, x2, y2) in enumerate(boxes):
+                image[y1:y2, x1:x2] = rng.integers(0, 255, 3)
+                mask = np.zeros((96, 128), np.uint8)
+                mask[y1:y2, x1:x2] = 255
+                cv2.imwrite(str(scene / "mask_visib" / f"{im_id:06d}_{gt_id:06d}.png"), mask)
+            cv2.imwrite(str(scene / "rgb" / f"{im_id:06d}.png"), image[..., ::-1])
+            gts[str(im_id)] = [{"obj_id": 1}, {"obj_id": 2}]
+        (scene / "scene_gt.json").write_text(json.dumps(gts))
+        (scene.parent.parent / "render_info.json").write_text("{}")
+    config = ObjectnessConfig(mosaics=1, val_every=2, steps=20)
+    figures = train_objectness([tmp_path / "data"], tmp_path / "run", config)
+    assert figures["train_candidates"] > 0 and figures["val_candidates"] > 0
+    assert 0 <= figures["val_objectness_ap50"] <= 1 and 0 <= figures["val_heuristic_recall50"] <= 1
+    info = json.loads((tmp_path / "run" / "proposer_objectness.json").read_text())
+    assert info["train_images"] == 2 and info["train_mosaics"] == 1 and info["features"] == list(FEATURES)
+    model = Objectness.load(tmp_path / "run" / "proposer_objectness.safetensors")
+    assert model.w1.shape == (config.hidden, len(FEATURES))
+    cached = list((tmp_path / "run").glob("candidates_train-*.npz"))
+    assert len(cached) == 1
+    with np.load(cached[0]) as data:
+        assert ((data["ious"] >= 0) & (data["ious"] <= 1)).all() and data["ious"].max() > 0.5
