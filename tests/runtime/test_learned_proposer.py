@@ -79,9 +79,10 @@ def test_proposals_upsampled_from_the_crops_equal_those_of_the_full_size_masks()
     proposer = build_proposer("learned", config=config)
     image, _ = shapes_image(5, (240, 320))
     proposals = proposer(image)
-    shape = (120, 160)
-    maps = [learned.predict(proposer.net, resize_to_width(image, width), shape) for width in config.widths]
-    regions = decode(maps, image, config)
+    maps, scales, largest = proposer.maps(image)
+    shape = maps[0][0].shape
+    assert shape == (120, 160) and np.array_equal(largest, resize_to_width(image, 320))
+    regions = decode(maps, largest, config, scales, proposer.objectness)
     full = torch.from_numpy(np.stack(masks_of(regions, shape)))
     expected = Proposals.from_masks(masks_to_size(full, (240, 320)), torch.tensor([r.score for r in regions]))
     assert len(proposals) == len(expected) >= 3
