@@ -1,9 +1,16 @@
 """Shared fixtures: paths to the repository and to the read-only real data in ../shared, Python's SIGINT handler."""
 
+import os
 import signal
 from pathlib import Path
 
 import pytest
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # One compute thread per xdist worker (OpenMP, BLAS; read when torch and numpy load, after this): the
+    # workers already fill the cores, and two workers of two threads each spend about half their CPU spinning.
+    for variable in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(variable, "1")
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_REAL = REPO_ROOT.parent / "shared" / "data" / "real"
