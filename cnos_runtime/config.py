@@ -155,6 +155,7 @@ class FastSamConfig:
 class ClassicalConfig:
     """Weight-free proposals: Felzenszwalb superpixels at several scales, grouped selective-search style.
 
+    input_width: the image is resized to this width first (`--classical-width`; smaller ones are enlarged).
     scales: Felzenszwalb `scale` values (larger = bigger segments); sigma: its Gaussian pre-smoothing.
     min_segment_fraction: smallest superpixel, as a fraction of the (resized) image area.
     min_area_fraction: regions smaller than this fraction of the image are not proposed.
@@ -173,6 +174,10 @@ class ClassicalConfig:
     min_fill: float = 0.2
     max_proposals: int = 200
     dedupe_iou: float = 0.85
+
+    def __post_init__(self) -> None:
+        if self.input_width < 16:
+            raise CnosError(f"ClassicalConfig.input_width must be >= 16, got {self.input_width}")
 
 
 @dataclass(frozen=True)

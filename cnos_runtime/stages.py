@@ -126,7 +126,9 @@ def add_options(parser, specs: Iterable[StageSpec]) -> None:
             if isinstance(default, bool):
                 parser.add_argument(option.flag, action="store_true", help=option.help)
             else:
-                parser.add_argument(option.flag, choices=option.choices, default=default, help=option.help)
+                kind = type(default) if isinstance(default, (int, float)) else None
+                parser.add_argument(option.flag, type=kind, choices=option.choices, default=default,
+                                    help=option.help)
 
 
 def describe_config(config: Any) -> Any:

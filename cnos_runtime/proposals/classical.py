@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..config import ClassicalConfig
-from ..stages import StageSpec
+from ..stages import Option, StageSpec
 from .base import Proposer, check_image, resize_to_width
 
 if TYPE_CHECKING:
@@ -196,4 +196,8 @@ def build_classical_proposer(weights=None, device: str = "cpu", config: Classica
     return ClassicalProposer(config or ClassicalConfig())
 
 
-SPEC = StageSpec(name="classical", build=build_classical_proposer, config=ClassicalConfig)
+SPEC = StageSpec(
+    name="classical", build=build_classical_proposer, config=ClassicalConfig,
+    options=(Option("--classical-width", "input_width",
+                    "width the image is resized to for --proposals classical (smaller is faster, coarser)"),),
+)

@@ -4,10 +4,15 @@ rectangle, their true masks, a depth map and intrinsics."""
 import numpy as np
 import torch
 
+from cnos_runtime.config import ClassicalConfig
 from helpers.synthetic_pack import COLOURS
 
 OBJ_IDS = (3, 5, 7)  # red, green, blue rectangles (synthetic_pack.COLOURS): the pack's objects
 K = np.array([[200.0, 0.0, 120.0], [0.0, 200.0, 90.0], [0.0, 0.0, 1.0]])
+# The classical proposer at the synthetic images' own width (its default enlarges them to 640 wide, about 15x
+# the CPU), where its proposals only feed the stages under test; test_proposals tests the default.
+NATIVE_CLASSICAL = ClassicalConfig(input_width=240)
+NATIVE_CLASSICAL_ARGS = ["--classical-width", "240"]
 
 
 def scene():

@@ -3,7 +3,7 @@
 import subprocess
 
 import pytest
-from helpers.synthetic_scene import scene
+from helpers.synthetic_scene import NATIVE_CLASSICAL, NATIVE_CLASSICAL_ARGS, scene
 from PIL import Image
 
 from cnos_runtime import batch
@@ -43,7 +43,7 @@ def test_a_bad_second_image_is_found_before_any_work_and_leaves_no_overlay(bank_
                                                                            no_work):
     out, vis = tmp_path / "results.json", tmp_path / "vis"
     assert main(["segment", *map(str, images), "--bank", str(bank_file), "--proposals", "classical",
-                 "--out", str(out), "--vis", str(vis)]) == 1
+                 *NATIVE_CLASSICAL_ARGS, "--out", str(out), "--vis", str(vis)]) == 1
     assert one_error_line(capsys) == f"cnos segment: error: {images[1]}: not a readable image (corrupt or " \
                                      "unsupported format)"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png", "bad.png"]
@@ -51,7 +51,7 @@ def test_a_bad_second_image_is_found_before_any_work_and_leaves_no_overlay(bank_
 
 @pytest.mark.slow  # five real segmentations (about 4 CPU-s each)
 def test_overlays_are_written_only_when_every_image_succeeds(bank_file, images, tmp_path):
-    segmenter = build_segmenter(load_bank(bank_file), "classical")
+    segmenter = build_segmenter(load_bank(bank_file), "classical", NATIVE_CLASSICAL)
     real_segment, calls = segmenter.segment, []
 
     def fail_on_second(image, **context):
@@ -84,11 +84,12 @@ def test_overlays_are_written_only_when_every_image_succeeds(bank_file, images, 
 def commands(tmp_path, bank_file, image, out):
     """Each command with an output `out` it cannot write; their other inputs are valid or never reached."""
     return {
-        "segment": ["segment", str(image), "--bank", str(bank_file), "--proposals", "classical", "--out", str(out)],
+        "segment": ["segment", str(image), "--bank", str(bank_file), "--proposals", "classical",
+                    *NATIVE_CLASSICAL_ARGS, "--out", str(out)],
         "segment --vis": ["segment", str(image), "--bank", str(bank_file), "--proposals", "classical",
-                          "--out", str(tmp_path / "ok.json"), "--vis", str(out)],
-        "infer-bop": ["infer-bop", str(tmp_path / "dataset"), "--proposals", "classical", "--method", "cnos",
-                      "--bank", str(bank_file), "--out", str(out)],
+                          *NATIVE_CLASSICAL_ARGS, "--out", str(tmp_path / "ok.json"), "--vis", str(out)],
+        "infer-bop": ["infer-bop", str(tmp_path / "dataset"), "--proposals", "classical", *NATIVE_CLASSICAL_ARGS,
+                      "--method", "cnos", "--bank", str(bank_file), "--out", str(out)],
         "bank": ["bank", str(tmp_path / "pack"), "--out", str(out)],
         "eval": ["eval", str(tmp_path / "results.json"), "--dataset", str(tmp_path / "dataset"), "--out", str(out)],
         "pbr-templates": ["pbr-templates", str(tmp_path / "dataset"), "--out", str(out)],

@@ -9,7 +9,7 @@ import shutil
 import numpy as np
 import pytest
 from helpers.synthetic_bop import write_test_split, write_train_pbr
-from helpers.synthetic_scene import K, scene, scene_depth
+from helpers.synthetic_scene import NATIVE_CLASSICAL_ARGS, K, scene, scene_depth
 from PIL import Image
 
 from cnos_runtime.bank import Bank, build_bank, load_bank, save_bank
@@ -37,8 +37,8 @@ def rgbd(tmp_path):
 
 def segment(rgbd, bank_file, *extra):
     return main(["segment", str(rgbd / "image.png"), "--bank", str(bank_file), "--proposals", "classical",
-                 "--scoring", "sam6d", "--out", str(rgbd / "out" / "results.json"), "--vis", str(rgbd / "vis"),
-                 *extra])
+                 *NATIVE_CLASSICAL_ARGS, "--scoring", "sam6d", "--out", str(rgbd / "out" / "results.json"),
+                 "--vis", str(rgbd / "vis"), *extra])
 
 
 def test_segment_rgbd_with_sam6d(rgbd, bank_file):
@@ -60,7 +60,8 @@ def test_segment_rgbd_with_sam6d_plus(rgbd, bank_file):
     assert segment(rgbd, bank_file, *depth) == 0
     exact = json.loads((rgbd / "out" / "results.json").read_text())
     assert main(["segment", str(rgbd / "image.png"), "--bank", str(bank_file), "--proposals", "classical",
-                 "--scoring", "sam6d+", "--out", str(rgbd / "plus" / "results.json"), *depth]) == 0
+                 *NATIVE_CLASSICAL_ARGS, "--scoring", "sam6d+", "--out", str(rgbd / "plus" / "results.json"),
+                 *depth]) == 0
     plus = json.loads((rgbd / "plus" / "results.json").read_text())
     assert plus and {entry["scoring"] for entry in plus} == {FORMULA_RGBD}
     assert sorted(e["score"] for e in plus) != pytest.approx(sorted(e["score"] for e in exact), abs=1e-4)
@@ -118,7 +119,7 @@ def test_an_old_bank_with_sam6d_is_a_clear_error(rgbd, bank_file, tmp_path, caps
     error = capsys.readouterr().err.strip()
     assert f"{old}: bank (version 1) has no patch descriptors" in error and "rebuild it with `cnos bank" in error
     assert main(["segment", str(rgbd / "image.png"), "--bank", str(old), "--proposals", "classical",
-                 "--out", str(tmp_path / "cnos.json")]) == 0
+                 *NATIVE_CLASSICAL_ARGS, "--out", str(tmp_path / "cnos.json")]) == 0
 
 
 @pytest.fixture(scope="module")
@@ -201,8 +202,9 @@ def test_a_later_images_zero_depth_publishes_no_overlay(rgbd, bank_file, capsys)
     the first image's); this is what the README must say."""
     Image.fromarray(np.zeros((180, 240), np.uint16)).save(rgbd / "zero.png")
     assert main(["segment", str(rgbd / "image.png"), str(rgbd / "image.png"), "--bank", str(bank_file),
-                 "--proposals", "classical", "--scoring", "sam6d", "--out", str(rgbd / "out" / "results.json"),
-                 "--vis", str(rgbd / "vis"), "--depth", str(rgbd / "depth.png"), str(rgbd / "zero.png"),
+                 "--proposals", "classical", *NATIVE_CLASSICAL_ARGS, "--scoring", "sam6d",
+                 "--out", str(rgbd / "out" / "results.json"), "--vis", str(rgbd / "vis"),
+                 "--depth", str(rgbd / "depth.png"), str(rgbd / "zero.png"),
                  "--camera", str(rgbd / "camera.json")]) == 1
     error = capsys.readouterr().err.strip().splitlines()[-1]
     assert error.startswith(f"cnos segment: error: {rgbd / 'zero.png'}: depth is all zero inside every one"), error

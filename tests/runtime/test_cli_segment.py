@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers.synthetic_scene import OBJ_IDS, scene
+from helpers.synthetic_scene import NATIVE_CLASSICAL_ARGS, OBJ_IDS, scene
 from PIL import Image
 from pycocotools import mask as mask_utils
 
@@ -30,7 +30,7 @@ def test_bank_command_writes_a_loadable_bank(bank_file):
 def test_segment_writes_results_timings_and_overlays(bank_file, scene_png, tmp_path, capsys):
     out = tmp_path / "results" / "cnos-classical_synthetic-test.json"
     code = main(["segment", str(scene_png), "--bank", str(bank_file), "--proposals", "classical",
-                 "--out", str(out), "--vis", str(tmp_path / "vis"), "--verbose"])
+                 *NATIVE_CLASSICAL_ARGS, "--out", str(out), "--vis", str(tmp_path / "vis"), "--verbose"])
     assert code == 0
     entries = json.loads(out.read_text())
     _, truth = scene()
@@ -54,14 +54,14 @@ def test_a_corrupt_image_is_named_and_nothing_is_written(bank_file, tmp_path, ca
     broken.write_bytes(b"\x89PNG\r\n\x1a\n not really")
     out = tmp_path / "results.json"
     assert main(["segment", str(broken), "--bank", str(bank_file), "--proposals", "classical",
-                 "--out", str(out)]) == 1
+                 *NATIVE_CLASSICAL_ARGS, "--out", str(out)]) == 1
     assert "broken.png" in capsys.readouterr().err
     assert not out.exists()
 
 
 def test_a_bank_for_another_descriptor_is_refused(bank_file, scene_png, tmp_path, capsys):
     assert main(["segment", str(scene_png), "--bank", str(bank_file), "--descriptor", "dinov2_vitl14",
-                 "--proposals", "classical", "--out", str(tmp_path / "r.json")]) == 1
+                 "--proposals", "classical", *NATIVE_CLASSICAL_ARGS, "--out", str(tmp_path / "r.json")]) == 1
     assert "efficientnet_lite0" in capsys.readouterr().err
 
 
@@ -69,7 +69,7 @@ def test_a_file_that_is_not_a_bank_is_refused(scene_png, tmp_path, capsys):
     fake = tmp_path / "bank.safetensors"
     fake.write_text("{}")
     assert main(["segment", str(scene_png), "--bank", str(fake), "--proposals", "classical",
-                 "--out", str(tmp_path / "r.json")]) == 1
+                 *NATIVE_CLASSICAL_ARGS, "--out", str(tmp_path / "r.json")]) == 1
     assert "bank.safetensors" in capsys.readouterr().err
 
 

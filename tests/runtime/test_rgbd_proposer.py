@@ -9,7 +9,7 @@ pytest.importorskip("open3d")
 
 from helpers.full_masks import full_masks
 
-from cnos_runtime.config import RgbdConfig
+from cnos_runtime.config import ClassicalConfig, RgbdConfig
 from cnos_runtime.errors import CnosError
 from cnos_runtime.proposals import PROPOSERS, boxes_from_masks, build_proposer
 
@@ -132,8 +132,10 @@ def test_the_same_input_gives_the_same_proposals():
 def tabletop_proposals():
     """Each proposer's proposals of the tabletop, called with context it may not use (scene and image ids)."""
     image, depth, K, _ = tabletop()
-    return {name: build_proposer(name)(image, depth=depth, K=K, scene_id=1, image_id=0)
-            for name in ("classical", "rgbd+classical", "rgbd")}
+    native = ClassicalConfig(input_width=image.shape[1])  # classical's default enlarges it to 640 (15x the CPU)
+    configs = {"classical": native, "rgbd+classical": (RgbdConfig(), native), "rgbd": None}
+    return {name: build_proposer(name, config=config)(image, depth=depth, K=K, scene_id=1, image_id=0)
+            for name, config in configs.items()}
 
 
 def test_the_union_with_classical_keeps_every_rgbd_mask_and_no_duplicates(tabletop_proposals):

@@ -4,19 +4,20 @@ import numpy as np
 import pytest
 import torch
 from helpers.full_masks import full_masks
-from helpers.synthetic_scene import iou, scene
+from helpers.synthetic_scene import NATIVE_CLASSICAL, iou, scene
 
 from cnos_runtime.bank import Bank
 from cnos_runtime.config import MatchingConfig, SegmenterConfig
 from cnos_runtime.descriptors import RANDOM_WEIGHTS, build_descriptor
 from cnos_runtime.errors import CnosError
 from cnos_runtime.proposals import Proposals, build_proposer
+from cnos_runtime.proposals.classical import ClassicalProposer
 from cnos_runtime.segmenter import STAGES, Segmenter, build_segmenter
 
 
 @pytest.fixture(scope="module")
 def scene_proposals():
-    return build_proposer("classical")(scene()[0])
+    return build_proposer("classical", config=NATIVE_CLASSICAL)(scene()[0])
 
 
 class FixedProposer:
@@ -93,10 +94,11 @@ def test_a_non_image_is_refused(bank, lite0):
 
 
 def test_build_segmenter_takes_the_banks_descriptor_and_the_named_proposer(bank, lite0):
-    segmenter = build_segmenter(bank, "classical")
+    segmenter = build_segmenter(bank, "classical", NATIVE_CLASSICAL)
     assert segmenter.descriptor.name == bank.descriptor_name == "efficientnet_lite0"
+    assert isinstance(segmenter.proposer, ClassicalProposer) and segmenter.proposer.config == NATIVE_CLASSICAL
     image, _ = scene()
-    expected = Segmenter(bank, build_proposer("classical"), lite0).segment(image)
+    expected = Segmenter(bank, build_proposer("classical", config=NATIVE_CLASSICAL), lite0).segment(image)
     detections = segmenter.segment(image)
     assert detections.obj_ids.tolist() == expected.obj_ids.tolist()
     assert torch.equal(detections.scores, expected.scores)

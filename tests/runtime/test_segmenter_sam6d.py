@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 from helpers.full_masks import full_masks
-from helpers.synthetic_scene import K, iou, scene, scene_depth
+from helpers.synthetic_scene import NATIVE_CLASSICAL, K, iou, scene, scene_depth
 
 from cnos_runtime.bank import Bank
 from cnos_runtime.config import SegmenterConfig
@@ -22,7 +22,7 @@ SAM6D = SegmenterConfig(scoring="sam6d")
 
 @pytest.fixture(scope="module")
 def scene_proposals():
-    return build_proposer("classical")(scene()[0])
+    return build_proposer("classical", config=NATIVE_CLASSICAL)(scene()[0])
 
 
 class RecordingProposer:

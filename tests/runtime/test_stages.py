@@ -86,3 +86,17 @@ def test_the_registries_and_the_weights_table_come_from_the_specs():
     assert sorted(declared) == sorted(CHECKPOINTS) and len(declared) == len(set(declared))
     assert CHECKPOINTS["sam2_hiera_l"].url.endswith("/sam2.1_hiera_large.pt")
     assert all(spec.config is not None for spec in PROPOSERS.values() if spec.options)
+
+
+def test_a_numeric_option_is_parsed_as_its_fields_type():
+    from cnos_runtime.config import ClassicalConfig
+
+    parser = argparse.ArgumentParser()
+    add_options(parser, PROPOSERS.values())
+    assert PROPOSERS["classical"].config_from(parser.parse_args([])) == ClassicalConfig()
+    args = parser.parse_args(["--classical-width", "320"])
+    assert PROPOSERS["classical"].config_from(args) == ClassicalConfig(input_width=320)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--classical-width", "wide"])
+    with pytest.raises(CnosError, match="input_width must be >= 16"):
+        PROPOSERS["classical"].config_from(parser.parse_args(["--classical-width", "8"]))
