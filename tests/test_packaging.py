@@ -6,6 +6,8 @@ import sys
 import tomllib
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[1]
 PROJECT_VERSION = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["version"]
 
@@ -32,6 +34,7 @@ def test_addon_manifest_version_is_the_project_version():
     assert addon_version() == PROJECT_VERSION
 
 
+@pytest.mark.slow  # imports torch, Open3D, Ray, ... in a fresh process; tests/test_layers.py checks the imports' names
 def test_every_runtime_module_imports_without_bpy():
     done = subprocess.run([sys.executable, "-c", IMPORT_ALL_WITH_BPY_BLOCKED], cwd=REPO, capture_output=True,
                           text=True, timeout=300)

@@ -135,14 +135,15 @@ def check_dataset_depth(args: argparse.Namespace, layout, images: list[tuple[int
 
 
 def check_ray_arguments(args: argparse.Namespace) -> None:
-    """Before any work: --workers and --gpus-per-worker need --ray, and valid values; a --ray address must
-    answer; with --ray, --device cuda and --gpus-per-worker go together."""
-    from ..distributed import check_address, check_pool
+    """Before any work: --workers and --gpus-per-worker need --ray, and valid values; --ray needs Ray
+    installed, and a --ray address must answer; with --ray, --device cuda and --gpus-per-worker go together."""
+    from ..distributed import check_address, check_pool, import_ray
 
     if args.ray is None:
         if args.workers is not None or args.gpus_per_worker:
             raise CnosError("--workers and --gpus-per-worker need --ray")
         return
+    import_ray()
     check_address(args.ray)
     check_pool(args.workers, args.gpus_per_worker)
     if args.device.startswith("cuda") != (args.gpus_per_worker > 0):

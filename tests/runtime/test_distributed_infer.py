@@ -460,17 +460,19 @@ def test_cli_a_killed_worker_is_one_line_of_stderr_and_the_results_equal_the_ser
     assert_same_results(load_results(tmp_path), serial)
 
 
-def test_ray_without_the_extra_is_a_one_line_error(dataset_and_bank, tmp_path):
+def test_ray_without_the_extra_is_a_one_line_error(dataset_and_bank, tmp_path, monkeypatch, capsys):
+    from cnos_runtime.cli import main
+
     root, bank = dataset_and_bank
-    code = ("import sys; sys.modules['ray'] = None\n"
-            "from cnos_runtime.cli import main\n"
-            f"sys.exit(main(['infer-bop', {str(root)!r}, '--bank', {str(bank)!r}, '--proposals', 'gt',"
-            f" '--method', 'm', '--out', {str(tmp_path)!r}, '--ray']))")
-    result = subprocess.run([sys.executable, "-c", code], cwd=REPO, check=False, capture_output=True, text=True,
-                            timeout=120, env={**os.environ, "PYTHONPATH": str(REPO)})
-    assert result.returncode == 1
-    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    for name in [name for name in sys.modules if name == "ray" or name.startswith("ray.")]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` now raises ImportError, as without the extra
+    capsys.readouterr()
+    assert main(["infer-bop", str(root), "--bank", str(bank), "--proposals", "gt", "--method", "m",
+                 "--out", str(tmp_path), "--ray"]) == 1
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert lines == ["cnos infer-bop: error: --ray needs Ray: pip install 'opencnos[distributed]'"]
+    assert not list(tmp_path.iterdir())
 
 
 @pytest.mark.slow

@@ -79,6 +79,7 @@ def test_from_scene_gt_info_alone_equals_bop_toolkit(results):
                for x, y, w, h in (e["bbox_obj"] for e in entries)) > 20
 
 
+@pytest.mark.slow  # writes and reads the masks of 100 images
 def test_from_the_masks_bop_toolkit_was_given(results, masked):
     check_against_golden(evaluate(results, masked, "test", BBOX))
 
@@ -90,6 +91,7 @@ def _uncompressed_rle(mask: np.ndarray) -> dict:
     return {"counts": np.diff(np.concatenate([[0], changes])).tolist(), "size": list(mask.shape)}
 
 
+@pytest.mark.slow  # writes and reads the masks of 100 images
 def test_from_a_scene_gt_coco_json(results, masked, tmp_path):
     """A scene_gt_coco.json in calc_gt_coco's format (ids = im_ids, uncompressed RLE, ignore as bool), and no
     masks: it is what is read."""
