@@ -48,8 +48,7 @@ def rgbd(tmp_path, truth):
 
 def segment(folder, bank_file, *extra):
     return main(["segment", str(folder / "image.png"), "--bank", str(bank_file), "--proposals", "classical",
-                 "--classical-width", "320", "--threshold", "0.0", "--out", str(folder / "out" / "results.json"),
-                 "--pose", *extra])
+                 "--threshold", "0.0", "--out", str(folder / "out" / "results.json"), "--pose", *extra])
 
 
 def whole_object(folder):
@@ -100,10 +99,10 @@ def test_pose_needs_the_camera_and_verify_needs_pose(rgbd, bank_file, capsys):
     assert segment(rgbd, bank_file) == 1
     assert "--pose needs the camera intrinsics" in capsys.readouterr().err
     assert main(["segment", str(rgbd / "image.png"), "--bank", str(bank_file), "--proposals", "classical",
-                 "--classical-width", "320", "--out", str(rgbd / "out" / "results.json"), "--verify"]) == 1
+                 "--out", str(rgbd / "out" / "results.json"), "--verify"]) == 1
     assert "--verify and --pose-objects need --pose" in capsys.readouterr().err
     assert main(["segment", str(rgbd / "image.png"), "--bank", str(bank_file), "--proposals", "classical",
-                 "--classical-width", "320", "--out", str(rgbd / "out" / "results.json"), "--pose-objects", "2"]) == 1
+                 "--out", str(rgbd / "out" / "results.json"), "--pose-objects", "2"]) == 1
     assert "--verify and --pose-objects need --pose" in capsys.readouterr().err
     assert segment(rgbd, bank_file, "--camera", str(rgbd / "camera.json"), "--pose-objects", "0") == 1
     assert "--pose-objects must be >= 1, got 0" in capsys.readouterr().err
@@ -221,8 +220,8 @@ def test_infer_bop_pose_writes_bop_pose_csv(rgbd, bank_file, truth, tmp_path):
     save_json_atomic(folder / "scene_camera.json", {"0": {"cam_K": K.ravel(), "depth_scale": DEPTH_SCALE}})
     save_json_atomic(dataset / "test_targets_bop19.json", [{"scene_id": 0, "im_id": 0, "obj_id": 1, "inst_count": 1}])
     out = tmp_path / "out"
-    assert main(["infer-bop", str(dataset), "--proposals", "classical", "--classical-width", "320", "--method", "posed",
-                 "--bank", str(bank_file), "--out", str(out), "--threshold", "0.0", "--pose"]) == 0
+    assert main(["infer-bop", str(dataset), "--proposals", "classical", "--method", "posed", "--bank",
+                 str(bank_file), "--out", str(out), "--threshold", "0.0", "--pose"]) == 0
     entries = json.loads((out / "posed_synth-test.json").read_text())
     rows = read_pose_results(out / "posed_synth-test.csv")
     assert len(rows) == len(entries) > 0
