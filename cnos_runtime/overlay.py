@@ -35,15 +35,9 @@ def text_scale(shape: tuple[int, ...]) -> float:
 def selected(detections, config: OverlayConfig = OverlayConfig()) -> np.ndarray:
     """Indices of the detections to draw (see OverlayConfig), lowest score first (so the best end on top)."""
     scores = detections.scores.cpu().numpy()
-    obj_ids = detections.obj_ids.cpu().numpy()
     order = np.argsort(-scores, kind="stable")
     if config.top_per_object is not None:
-        rank = np.zeros(len(order), np.int64)
-        seen: dict[int, int] = {}
-        for position, index in enumerate(order):
-            rank[position] = seen.get(int(obj_ids[index]), 0)
-            seen[int(obj_ids[index])] = rank[position] + 1
-        candidates = order[rank < config.top_per_object]
+        candidates = detections.best_per_object(config.top_per_object)
     elif config.score_threshold is not None:
         candidates = order[scores[order] >= config.score_threshold]
     else:

@@ -47,6 +47,25 @@ class Detections:
         """The BOP `time`: proposal + matching stages; as in the reference, descriptors count as proposal time."""
         return float(sum(self.timings.get(stage, 0.0) for stage in STAGES))
 
+    def best_per_object(self, count: int) -> np.ndarray:
+        """Indices of the `count` highest-scored detections of each object, best first (equal scores in
+        index order)."""
+        order = np.argsort(-self.scores.cpu().numpy(), kind="stable")
+        seen: dict[int, int] = {}
+        rank = np.zeros(len(order), np.int64)
+        for position, obj_id in enumerate(self.obj_ids.cpu().numpy()[order].tolist()):
+            rank[position] = seen.get(obj_id, 0)
+            seen[obj_id] = rank[position] + 1
+        return order[rank < count]
+
+    def select(self, indices: np.ndarray) -> Detections:
+        """The detections at `indices`, in that order (timings copied)."""
+        index = torch.as_tensor(np.asarray(indices, np.int64))
+        chosen = index.tolist()
+        return Detections(self.regions.select(index), self.boxes[index], self.obj_ids[index], self.scores[index],
+                          dict(self.timings), None if self.formulas is None else [self.formulas[i] for i in chosen],
+                          None if self.poses is None else [self.poses[i] for i in chosen])
+
 
 class Segmenter:
     """Segments the bank's objects in RGB(-D) images: `segment(image, depth=None, K=None, **context)`.

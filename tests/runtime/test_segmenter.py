@@ -100,3 +100,25 @@ def test_build_segmenter_takes_the_banks_descriptor_and_the_named_proposer(bank,
     detections = segmenter.segment(image)
     assert detections.obj_ids.tolist() == expected.obj_ids.tolist()
     assert torch.equal(detections.scores, expected.scores)
+
+
+def test_best_per_object_and_select_keep_the_top_detections_of_each_object():
+    """The `count` best of each object by score, best first; select carries masks, boxes, formulas and poses."""
+    from cnos_runtime.masks import MaskRegions
+    from cnos_runtime.segmenter import Detections
+
+    masks = torch.zeros(5, 20, 20, dtype=torch.bool)
+    for index in range(5):
+        masks[index, index:index + 3, 2 * index:2 * index + 4] = True
+    regions = MaskRegions.from_masks(masks)
+    detections = Detections(regions, regions.offsets.float(), obj_ids=torch.tensor([1, 2, 1, 1, 2]),
+                            scores=torch.tensor([0.5, 0.9, 0.7, 0.6, 0.9]), timings={"matching": 1.0},
+                            formulas=list("abcde"), poses=list("ABCDE"))
+    assert detections.best_per_object(1).tolist() == [1, 2]  # equal scores: the lower index first
+    assert detections.best_per_object(2).tolist() == [1, 4, 2, 3]
+    assert len(detections.best_per_object(9)) == 5
+    chosen = detections.select(detections.best_per_object(1))
+    assert chosen.obj_ids.tolist() == [2, 1] and chosen.formulas == ["b", "c"] and chosen.poses == ["B", "C"]
+    assert torch.equal(chosen.regions.full(1), masks[2]) and torch.equal(chosen.boxes, detections.boxes[[1, 2]])
+    assert chosen.timings == {"matching": 1.0} and chosen.timings is not detections.timings
+    assert len(detections.select(detections.best_per_object(0))) == 0
