@@ -30,9 +30,10 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 
 import numpy as np  # noqa: E402
 from accuracy import Replay, load_frame, onboarded, render  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
 from cnos_runtime import bop_io  # noqa: E402
-from cnos_runtime.bank import build_bank  # noqa: E402
+from cnos_runtime.bank import build_bank, load_bank, save_bank  # noqa: E402
 from cnos_runtime.config import SegmenterConfig  # noqa: E402
 from cnos_runtime.descriptors import build_descriptor  # noqa: E402
 from cnos_runtime.images import load_rgb  # noqa: E402
@@ -49,6 +50,7 @@ from cnos_runtime.segmenter import Segmenter  # noqa: E402
 LMO = REPO.parent / "shared" / "data" / "real" / "lmo_dev"
 LMO_IDS = (1, 5, 6, 8, 9, 10, 11, 12)
 PROPOSERS = ("gt", "rgbd", "rgbd+classical")
+LMO_PROPOSERS = ("classical", "learned")  # RGB-only proposers (LM-O dev has no depth)
 MODES = (("depth", True), ("depth", False), ("rgb", True), ("rgb", False))  # (input, refine)
 
 
@@ -64,20 +66,21 @@ def evaluation_copy(dataset: Path, work: Path) -> Path:
 
 
 def pose_ar(csv: Path, dataset: Path) -> dict:
-    """{AR, AR_VSD, AR_MSSD, AR_MSPD} from cnos_runtime.pose_eval (None where not computed)."""
+    """{AR, AR_VSD, AR_MSSD, AR_MSPD} from cnos_runtime.pose_eval (None where not computed) and the per-object
+    ARs ({obj_id: {AR_MSSD: ..., ...}})."""
     from cnos_runtime.pose_eval import evaluate_poses
 
     report = evaluate_poses(csv, dataset, "test", progress=False)
     recalls = report.average_recall
     parts = [recalls[name] for name in ("vsd", "mssd", "mspd") if recalls.get(name) is not None]
     return {"AR": float(np.mean(parts)), "AR_VSD": recalls.get("vsd"), "AR_MSSD": recalls.get("mssd"),
-            "AR_MSPD": recalls.get("mspd")}
+            "AR_MSPD": recalls.get("mspd"), "per_object": report.per_object}
 
 
 def pose_rows(stage: PoseStage, detected: list, frames: dict, use_depth: bool) -> tuple[list[PoseRow], dict]:
     """Pose every image's detections; rows for the CSV and the seconds per detection of each step."""
     rows, steps = [], {"coarse": [], "refine": [], "image_cpu": [], "image_wall": []}
-    for (scene_id, im_id), detections in detected:
+    for (scene_id, im_id), detections in tqdm(detected, desc="pose", unit="image", leave=False):
         image, depth, K = frames[scene_id, im_id]
         cpu, wall = time.process_time(), time.perf_counter()
         detections = stage(image, detections, depth if use_depth else None, K)
@@ -95,7 +98,8 @@ def pose_rows(stage: PoseStage, detected: list, frames: dict, use_depth: bool) -
 def detect(segmenter: Segmenter, frames: dict, use_depth: bool) -> list:
     return [((scene_id, im_id), segmenter.detect(image, depth if use_depth else None, K if use_depth else None,
                                                   scene_id=scene_id, image_id=im_id))
-            for (scene_id, im_id), (image, depth, K) in frames.items()]
+            for (scene_id, im_id), (image, depth, K) in tqdm(frames.items(), desc="detect", unit="image",
+                                                             leave=False)]
 
 
 def mode_name(mode: str, refine: bool) -> str:
@@ -166,23 +170,23 @@ def scenes_table(work: Path, args) -> None:
                 rows)
 
 
-def lmo_table(work: Path, args) -> None:
-    if not LMO.is_dir():
-        print(f"\nLM-O dev: {LMO} not found, skipped")
-        return
-    descriptor = build_descriptor("efficientnet_lite0")
-    pack = args.lmo_pack or onboarded(work, f"pack-lmo-{args.views}",
-                                      [LMO / "models" / f"obj_{obj_id:06d}.ply" for obj_id in LMO_IDS],
-                                      list(LMO_IDS), args.views)
-    bank = build_bank(pack, descriptor, progress=False)
-    pose_models = load_models(pack, bank.obj_ids)
+def lmo_images(count: int) -> list[tuple[int, int]]:
+    """`count` of LM-O dev's target images spread over the sequence: every k-th (k = images // count)."""
+    images = target_images(bop_io.load_targets(bop_io.DatasetLayout(LMO, "test").targets_path()))
+    return images[::max(1, len(images) // count)][:count]
+
+
+def lmo_bank(work: Path, pack: Path, descriptor):
+    """The bank of `pack`, cached as WORK/bank-PACKNAME.safetensors (as benchmarks/real.py caches it)."""
+    path = work / f"bank-{pack.name}.safetensors"
+    if path.exists():
+        return load_bank(path, descriptor)
+    return load_bank(save_bank(build_bank(pack, descriptor, progress=False), path), descriptor)
+
+
+def lmo_view(work: Path, images: list[tuple[int, int]]) -> Path:
+    """WORK/lmo_dev-subset: LM-O dev linked, with the targets of `images` only."""
     layout = bop_io.DatasetLayout(LMO, "test")
-    images = target_images(bop_io.load_targets(layout.targets_path()))[:args.lmo_images]
-    cameras = bop_io.load_scene_camera(layout.scene_camera_path(images[0][0]))
-    frames = {(scene_id, im_id): (load_rgb(layout.image_path(scene_id, im_id)), None, cameras[im_id]["cam_K"])
-              for scene_id, im_id in images}
-    segmenter = Segmenter(bank, build_proposer("classical"), descriptor, SegmenterConfig(scoring="sam6d"))
-    detected = detect(segmenter, frames, False)
     targets = work / "lmo_dev-subset"
     if targets.exists():
         shutil.rmtree(targets)
@@ -194,17 +198,60 @@ def lmo_table(work: Path, args) -> None:
     bop_io.save_json_atomic(targets / "test_targets_bop19.json",
                             [target for target in bop_io.load_targets(layout.targets_path())
                              if (target["scene_id"], target["im_id"]) in kept])
-    rows = []
-    for refine in (True, False):
-        if mode_name("rgb", refine) not in args.modes:
-            continue
-        stage = PoseStage(bank, descriptor, pose_models, PoseConfig(refine=refine, objects=args.objects))
-        pose, steps = pose_rows(stage, detected, frames, False)
-        csv = write_pose_results(work / f"bench{'refined' if refine else 'coarse'}_lmo-test.csv", pose)
-        ar = pose_ar(csv, targets)
-        rows.append(("LM-O dev", "classical", "rgb", refine, ar, len(pose), steps, os.getloadavg()[0]))
+    return targets
+
+
+def lmo_table(work: Path, args) -> None:
+    if not LMO.is_dir():
+        print(f"\nLM-O dev: {LMO} not found, skipped")
+        return
+    descriptor = build_descriptor("efficientnet_lite0")
+    pack = args.lmo_pack or onboarded(work, f"pack-lmo-{args.views}",
+                                      [LMO / "models" / f"obj_{obj_id:06d}.ply" for obj_id in LMO_IDS],
+                                      list(LMO_IDS), args.views)
+    bank = lmo_bank(work, pack, descriptor)
+    pose_models = load_models(pack, bank.obj_ids)
+    layout = bop_io.DatasetLayout(LMO, "test")
+    images = lmo_images(args.lmo_images)
+    cameras = bop_io.load_scene_camera(layout.scene_camera_path(images[0][0]))
+    frames = {(scene_id, im_id): (load_rgb(layout.image_path(scene_id, im_id)), None, cameras[im_id]["cam_K"])
+              for scene_id, im_id in images}
+    targets = lmo_view(work, images)
+    print(f"LM-O dev images {[im_id for _, im_id in images]}", flush=True)
+    rows, found, per_object = [], [], {}
+    for proposer_name in args.lmo_proposers:
+        segmenter = Segmenter(bank, build_proposer(proposer_name), descriptor, SegmenterConfig(scoring="sam6d"))
+        cpu = time.process_time()
+        detected = detect(segmenter, frames, False)
+        detect_cpu = time.process_time() - cpu
+        all_count = sum(len(detections) for _, detections in detected)
+        if args.lmo_top:
+            detected = [(key, detections.select(detections.best_per_object(args.lmo_top)))
+                        for key, detections in detected]
+        found.append((proposer_name, all_count, sum(len(detections) for _, detections in detected), detect_cpu))
+        for refine in (True, False):
+            if mode_name("rgb", refine) not in args.modes:
+                continue
+            stage = PoseStage(bank, descriptor, pose_models, PoseConfig(refine=refine, objects=args.objects))
+            pose, steps = pose_rows(stage, detected, frames, False)
+            method = f"bench{proposer_name}{'refined' if refine else 'coarse'}"
+            csv = write_pose_results(work / f"{method}_lmo-test.csv", pose)
+            ar = pose_ar(csv, targets)
+            per_object[proposer_name, refine] = ar["per_object"]
+            rows.append(("LM-O dev", proposer_name, "rgb", refine, ar, len(pose), steps, os.getloadavg()[0]))
+            print(f"  LM-O {proposer_name} refine={refine}: AR {ar['AR']:.3f}", flush=True)
+    top = f"the {args.lmo_top} best detections of each object per image posed" if args.lmo_top else "all posed"
     print_table(f"LM-O dev, {len(images)} real images, RGB only (AR = mean of AR_MSSD and AR_MSPD: no depth for "
-                "VSD)", rows)
+                f"VSD), {args.views}-view templates, efficientnet_lite0, sam6d scoring, {top}", rows)
+    print("\n| proposals | detections | posed | detection CPU s / image |\n| --- | --- | --- | --- |")
+    for proposer_name, all_count, posed, detect_cpu in found:
+        print(f"| {proposer_name} | {all_count} | {posed} | {detect_cpu / len(images):.1f} |")
+    print("\nAR per object (mean of AR_MSSD and AR_MSPD)\n| proposals | refine | "
+          + " | ".join(str(obj_id) for obj_id in LMO_IDS) + " |\n|" + " --- |" * (2 + len(LMO_IDS)))
+    for (proposer_name, refine), objects in per_object.items():
+        figures = [np.mean(list(objects[obj_id].values())) if obj_id in objects else None for obj_id in LMO_IDS]
+        print(f"| {proposer_name} | {'yes' if refine else 'no'} | "
+              + " | ".join("-" if value is None else f"{value:.3f}" for value in figures) + " |", flush=True)
 
 
 TABLES = {"scenes": scenes_table, "lmo": lmo_table}
@@ -220,7 +267,12 @@ def main() -> int:
     parser.add_argument("--images", type=int, default=12)
     parser.add_argument("--views", type=int, default=42)
     parser.add_argument("--samples", type=int, default=32)
-    parser.add_argument("--lmo-images", type=int, default=20)
+    parser.add_argument("--lmo-images", type=int, default=20, help="LM-O dev images: every k-th target image")
+    parser.add_argument("--lmo-proposers", default="classical,learned")
+    parser.add_argument("--lmo-top", type=int, default=3,
+                        help="LM-O: pose the N best detections (by detection score) of each object in an image "
+                             "(0: every detection; BOP scores the inst_count best estimates of each target, 1 on "
+                             "LM-O)")
     parser.add_argument("--modes", default=",".join(mode_name(*mode) for mode in MODES),
                         help="rows of the tables, comma-separated, of depth-refined, depth-coarse, rgb-refined, "
                              "rgb-coarse")
@@ -229,7 +281,9 @@ def main() -> int:
     parser.add_argument("--lmo-pack", type=Path, help="an LM-O template pack (default: onboarded into WORK)")
     args = parser.parse_args()
     args.scenes, args.proposers, args.modes = args.scenes.split(","), args.proposers.split(","), args.modes.split(",")
+    args.lmo_proposers = args.lmo_proposers.split(",")
     unknown = (sorted(set(args.tables.split(",")) - set(TABLES)) + sorted(set(args.proposers) - set(PROPOSERS))
+               + sorted(set(args.lmo_proposers) - set(LMO_PROPOSERS))
                + sorted(set(args.modes) - {mode_name(*mode) for mode in MODES}))
     if unknown:
         parser.error(f"unknown table, proposer or mode: {', '.join(unknown)}")
