@@ -4,15 +4,23 @@
 - `scenes`: the rendered test scenes (`scenes/heldout.toml`, `scenes/cluttered.toml`, cached in WORK as
   benchmarks/accuracy.py caches them) with `gt`, `rgbd` and `rgbd+classical` proposals scored by `sam6d`; each
   set of detections is posed four ways: with / without depth x with / without refinement.
-- `lmo`: LM-O dev (../shared/data/real/lmo_dev, real, RGB only: no depth, no masks): `classical` proposals,
-  RGB-only poses with and without the silhouette search; MSSD and MSPD only (VSD needs the depth images).
+- `lmo`: LM-O dev (../shared/data/real/lmo_dev, real, RGB only: no depth, no masks): `--lmo-images` of its 100
+  target images (every k-th), `--lmo-proposers` (default `classical` and `learned`) scored by `sam6d`, the
+  `--lmo-top` best detections of each object in each image posed (default 3: BOP scores the inst_count best
+  estimates of each target object, 1 on LM-O; 0 poses all), RGB-only poses with and without the silhouette
+  search; MSSD and MSPD only (VSD needs the depth images); the detections per proposer, the detection CPU-s per
+  image and the AR per object.
+- `lmo-rgbd`: LM-O dev's image 3 with the real depth of ../shared/data/real/lm_example (the same photo), the
+  LM-O proposers and `rgbd`, RGB-D poses with and without ICP; VSD, MSSD and MSPD.
 
 The templates are onboarded from the dataset's own models (`models/obj_*.ply`, as a BOP user onboards BOP's
-models), so the pose stage's poses, which are of the onboarded files, are in the dataset's model frame. The
-rendered datasets have no `models_eval/`: their `models/` are used as the evaluation models (a view in WORK);
-their models_info.json lists the symmetries the assets declare (scenes/assets/*.symmetries.json). Usage:
-  python benchmarks/pose.py [--work DIR] [--tables scenes,lmo] [--scenes heldout,cluttered]
+models; `--lmo-pack` takes a pack onboarded so, its bank cached as WORK/bank-PACKNAME.safetensors), so the
+pose stage's poses, which are of the onboarded files, are in the dataset's model frame. The rendered datasets
+have no `models_eval/`: their `models/` are used as the evaluation models (a view in WORK); their
+models_info.json lists the symmetries the assets declare (scenes/assets/*.symmetries.json). Usage:
+  python benchmarks/pose.py [--work DIR] [--tables scenes,lmo,lmo-rgbd] [--scenes heldout,cluttered]
       [--proposers gt,rgbd,rgbd+classical] [--images 12] [--lmo-images 20] [--lmo-pack PACK]
+      [--lmo-proposers classical,learned] [--lmo-top 3]
 """
 
 from __future__ import annotations
@@ -27,9 +35,11 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
+sys.path.insert(0, str(REPO / "tests"))  # helpers/pose_eval_dataset.py: LM-O's image 3 with lm_example's depth
 
 import numpy as np  # noqa: E402
-from accuracy import Replay, load_frame, onboarded, render  # noqa: E402
+from accuracy import LM_EXAMPLE, Replay, load_frame, onboarded, render  # noqa: E402
+from helpers import pose_eval_dataset  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from cnos_runtime import bop_io  # noqa: E402
@@ -160,7 +170,7 @@ def scenes_table(work: Path, args) -> None:
                     stage = PoseStage(bank, descriptor, pose_models, PoseConfig(refine=refine, objects=args.objects))
                     pose, steps = pose_rows(stage, detected, frames, use_depth)
                     method = f"bench{proposer_name.replace('+', 'plus')}{mode}{'refined' if refine else 'coarse'}"
-                    csv = write_pose_results(work / f"{method}_{dataset.name}-test.csv", pose)
+                    csv = write_pose_results(work / f"{method}_lmo-test.csv", pose)
                     ar = pose_ar(csv, evaluated)
                     rows.append((scene, proposer_name, mode, refine, ar, len(pose), steps, os.getloadavg()[0]))
                     print(f"  {scene} {proposer_name} {mode} refine={refine}: AR {ar['AR']:.3f}", flush=True)
@@ -184,6 +194,16 @@ def lmo_bank(work: Path, pack: Path, descriptor):
     return load_bank(save_bank(build_bank(pack, descriptor, progress=False), path), descriptor)
 
 
+def lmo_templates(work: Path, args) -> tuple:
+    """The descriptor, the bank and the pose models of LM-O's 8 objects (`--lmo-pack`, or onboarded)."""
+    descriptor = build_descriptor("efficientnet_lite0")
+    pack = args.lmo_pack or onboarded(work, f"pack-lmo-{args.views}",
+                                      [LMO / "models" / f"obj_{obj_id:06d}.ply" for obj_id in LMO_IDS],
+                                      list(LMO_IDS), args.views)
+    bank = lmo_bank(work, pack, descriptor)
+    return descriptor, bank, load_models(pack, bank.obj_ids)
+
+
 def lmo_view(work: Path, images: list[tuple[int, int]]) -> Path:
     """WORK/lmo_dev-subset: LM-O dev linked, with the targets of `images` only."""
     layout = bop_io.DatasetLayout(LMO, "test")
@@ -201,28 +221,22 @@ def lmo_view(work: Path, images: list[tuple[int, int]]) -> Path:
     return targets
 
 
-def lmo_table(work: Path, args) -> None:
-    if not LMO.is_dir():
-        print(f"\nLM-O dev: {LMO} not found, skipped")
-        return
-    descriptor = build_descriptor("efficientnet_lite0")
-    pack = args.lmo_pack or onboarded(work, f"pack-lmo-{args.views}",
-                                      [LMO / "models" / f"obj_{obj_id:06d}.ply" for obj_id in LMO_IDS],
-                                      list(LMO_IDS), args.views)
-    bank = lmo_bank(work, pack, descriptor)
-    pose_models = load_models(pack, bank.obj_ids)
-    layout = bop_io.DatasetLayout(LMO, "test")
-    images = lmo_images(args.lmo_images)
-    cameras = bop_io.load_scene_camera(layout.scene_camera_path(images[0][0]))
-    frames = {(scene_id, im_id): (load_rgb(layout.image_path(scene_id, im_id)), None, cameras[im_id]["cam_K"])
-              for scene_id, im_id in images}
-    targets = lmo_view(work, images)
-    print(f"LM-O dev images {[im_id for _, im_id in images]}", flush=True)
+def lmo_setting(args) -> str:
+    top = f"the {args.lmo_top} best detections of each object per image posed" if args.lmo_top else "all posed"
+    return f"{args.views}-view templates, efficientnet_lite0, sam6d scoring, {top}"
+
+
+def lmo_rows(data: str, work: Path, args, templates: tuple, frames: dict, dataset: Path, proposers, mode: str):
+    """Per proposer: detect (sam6d), keep the `--lmo-top` best of each object, pose refined and coarse (`mode`:
+    rgb or depth), score on `dataset` (results WORK/benchPROPOSERMODE{refined,coarse}_lmo-test.csv); the table
+    rows, (proposer, detections, posed, detection CPU s) and per-object ARs."""
+    bank, descriptor, pose_models = templates
+    use_depth = mode == "depth"
     rows, found, per_object = [], [], {}
-    for proposer_name in args.lmo_proposers:
+    for proposer_name in proposers:
         segmenter = Segmenter(bank, build_proposer(proposer_name), descriptor, SegmenterConfig(scoring="sam6d"))
         cpu = time.process_time()
-        detected = detect(segmenter, frames, False)
+        detected = detect(segmenter, frames, use_depth)
         detect_cpu = time.process_time() - cpu
         all_count = sum(len(detections) for _, detections in detected)
         if args.lmo_top:
@@ -230,22 +244,42 @@ def lmo_table(work: Path, args) -> None:
                         for key, detections in detected]
         found.append((proposer_name, all_count, sum(len(detections) for _, detections in detected), detect_cpu))
         for refine in (True, False):
-            if mode_name("rgb", refine) not in args.modes:
+            if mode_name(mode, refine) not in args.modes:
                 continue
             stage = PoseStage(bank, descriptor, pose_models, PoseConfig(refine=refine, objects=args.objects))
-            pose, steps = pose_rows(stage, detected, frames, False)
-            method = f"bench{proposer_name}{'refined' if refine else 'coarse'}"
+            pose, steps = pose_rows(stage, detected, frames, use_depth)
+            method = f"bench{proposer_name.replace('+', 'plus')}{mode}{'refined' if refine else 'coarse'}"
             csv = write_pose_results(work / f"{method}_lmo-test.csv", pose)
-            ar = pose_ar(csv, targets)
+            ar = pose_ar(csv, dataset)
             per_object[proposer_name, refine] = ar["per_object"]
-            rows.append(("LM-O dev", proposer_name, "rgb", refine, ar, len(pose), steps, os.getloadavg()[0]))
-            print(f"  LM-O {proposer_name} refine={refine}: AR {ar['AR']:.3f}", flush=True)
-    top = f"the {args.lmo_top} best detections of each object per image posed" if args.lmo_top else "all posed"
-    print_table(f"LM-O dev, {len(images)} real images, RGB only (AR = mean of AR_MSSD and AR_MSPD: no depth for "
-                f"VSD), {args.views}-view templates, efficientnet_lite0, sam6d scoring, {top}", rows)
+            rows.append((data, proposer_name, mode, refine, ar, len(pose), steps, os.getloadavg()[0]))
+            print(f"  {data} {proposer_name} {mode} refine={refine}: AR {ar['AR']:.3f}", flush=True)
+    return rows, found, per_object
+
+
+def print_found(found: list, images: int) -> None:
     print("\n| proposals | detections | posed | detection CPU s / image |\n| --- | --- | --- | --- |")
     for proposer_name, all_count, posed, detect_cpu in found:
-        print(f"| {proposer_name} | {all_count} | {posed} | {detect_cpu / len(images):.1f} |")
+        print(f"| {proposer_name} | {all_count} | {posed} | {detect_cpu / images:.1f} |")
+
+
+def lmo_table(work: Path, args) -> None:
+    if not LMO.is_dir():
+        print(f"\nLM-O dev: {LMO} not found, skipped")
+        return
+    descriptor, bank, pose_models = lmo_templates(work, args)
+    layout = bop_io.DatasetLayout(LMO, "test")
+    images = lmo_images(args.lmo_images)
+    cameras = bop_io.load_scene_camera(layout.scene_camera_path(images[0][0]))
+    frames = {(scene_id, im_id): (load_rgb(layout.image_path(scene_id, im_id)), None, cameras[im_id]["cam_K"])
+              for scene_id, im_id in images}
+    targets = lmo_view(work, images)
+    print(f"LM-O dev images {[im_id for _, im_id in images]}", flush=True)
+    rows, found, per_object = lmo_rows("LM-O dev", work, args, (bank, descriptor, pose_models), frames, targets,
+                                       args.lmo_proposers, "rgb")
+    print_table(f"LM-O dev, {len(images)} real images, RGB only (AR = mean of AR_MSSD and AR_MSPD: no depth for "
+                f"VSD), {lmo_setting(args)}", rows)
+    print_found(found, len(images))
     print("\nAR per object (mean of AR_MSSD and AR_MSPD)\n| proposals | refine | "
           + " | ".join(str(obj_id) for obj_id in LMO_IDS) + " |\n|" + " --- |" * (2 + len(LMO_IDS)))
     for (proposer_name, refine), objects in per_object.items():
@@ -254,7 +288,28 @@ def lmo_table(work: Path, args) -> None:
               + " | ".join("-" if value is None else f"{value:.3f}" for value in figures) + " |", flush=True)
 
 
-TABLES = {"scenes": scenes_table, "lmo": lmo_table}
+def lmo_rgbd_table(work: Path, args) -> None:
+    """LM-O dev's image 3 with the real depth of lm_example (the same photo, pose_eval_dataset.write_rgbd_image):
+    RGB-D poses of the LM-O proposers' and `rgbd`'s detections, VSD included."""
+    if not (LMO.is_dir() and LM_EXAMPLE.is_dir()):
+        print(f"\nLM-O RGB-D: {LMO} or {LM_EXAMPLE} not found, skipped")
+        return
+    templates = lmo_templates(work, args)
+    dataset = work / "lmo_rgbd"
+    if dataset.exists():
+        shutil.rmtree(dataset)
+    pose_eval_dataset.write_rgbd_image(LMO, LM_EXAMPLE, dataset)
+    layout = bop_io.DatasetLayout(dataset, "test")
+    cameras = {2: bop_io.load_scene_camera(layout.scene_camera_path(2))}
+    frames = {(2, 3): load_frame(layout, cameras, 2, 3)}
+    rows, found, _ = lmo_rows("LM-O dev image 3 + lm_example depth", work, args, templates, frames, dataset,
+                              [*args.lmo_proposers, "rgbd"], "depth")
+    print_table(f"LM-O dev image 3 with the real depth of lm_example (AR of VSD, MSSD, MSPD), {lmo_setting(args)}",
+                rows)
+    print_found(found, 1)
+
+
+TABLES = {"scenes": scenes_table, "lmo": lmo_table, "lmo-rgbd": lmo_rgbd_table}
 
 
 def main() -> int:
