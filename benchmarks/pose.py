@@ -195,13 +195,13 @@ def lmo_bank(work: Path, pack: Path, descriptor):
 
 
 def lmo_templates(work: Path, args) -> tuple:
-    """The descriptor, the bank and the pose models of LM-O's 8 objects (`--lmo-pack`, or onboarded)."""
+    """The bank, the descriptor and the pose models of LM-O's 8 objects (`--lmo-pack`, or onboarded)."""
     descriptor = build_descriptor("efficientnet_lite0")
     pack = args.lmo_pack or onboarded(work, f"pack-lmo-{args.views}",
                                       [LMO / "models" / f"obj_{obj_id:06d}.ply" for obj_id in LMO_IDS],
                                       list(LMO_IDS), args.views)
     bank = lmo_bank(work, pack, descriptor)
-    return descriptor, bank, load_models(pack, bank.obj_ids)
+    return bank, descriptor, load_models(pack, bank.obj_ids)
 
 
 def lmo_view(work: Path, images: list[tuple[int, int]]) -> Path:
@@ -267,7 +267,7 @@ def lmo_table(work: Path, args) -> None:
     if not LMO.is_dir():
         print(f"\nLM-O dev: {LMO} not found, skipped")
         return
-    descriptor, bank, pose_models = lmo_templates(work, args)
+    templates = lmo_templates(work, args)
     layout = bop_io.DatasetLayout(LMO, "test")
     images = lmo_images(args.lmo_images)
     cameras = bop_io.load_scene_camera(layout.scene_camera_path(images[0][0]))
@@ -275,7 +275,7 @@ def lmo_table(work: Path, args) -> None:
               for scene_id, im_id in images}
     targets = lmo_view(work, images)
     print(f"LM-O dev images {[im_id for _, im_id in images]}", flush=True)
-    rows, found, per_object = lmo_rows("LM-O dev", work, args, (bank, descriptor, pose_models), frames, targets,
+    rows, found, per_object = lmo_rows("LM-O dev", work, args, templates, frames, targets,
                                        args.lmo_proposers, "rgb")
     print_table(f"LM-O dev, {len(images)} real images, RGB only (AR = mean of AR_MSSD and AR_MSPD: no depth for "
                 f"VSD), {lmo_setting(args)}", rows)
