@@ -8,8 +8,8 @@ distance map inside the foreground; every region at every level and scale is a c
 SAM's automatic generator gives several granularities), and so is the union of two nearby regions of similar
 colour (an object cut in two by its texture or by an occluder). Candidates are ranked, de-duplicated by
 mask IoU and capped. A region's heuristic score is its mean foreground probability times its peak interior
-distance; with `LearnedConfig.objectness` the learned objectness model (`objectness.py`) scores it from
-that and a few more numbers of the maps. The weights ship with the package (`proposals/weights/`, sha256 in
+distance; by default (`LearnedConfig.objectness`) the learned objectness model (`objectness.py`) scores it
+from that and a few more numbers of the maps. The weights ship with the package (`proposals/weights/`, sha256 in
 `weights.SHIPPED`); nothing is downloaded.
 """
 
@@ -51,8 +51,8 @@ class LearnedConfig:
     min_area_fraction / max_area_fraction: candidates outside these fractions of the image are dropped.
     dedupe_iou: a candidate whose mask IoU with a better one reaches this is dropped.
     threads: torch CPU threads for the network (1 is fastest on a loaded machine).
-    objectness: rank (and score) the candidates by the learned objectness model instead of the heuristic
-        score (`objectness.py`, weights shipped beside the network's).
+    objectness: rank (and score) the candidates by the learned objectness model (`objectness.py`, weights
+        shipped beside the network's); False: by the heuristic score.
     """
 
     widths: tuple[int, ...] = (320, 480, 640)
@@ -67,7 +67,7 @@ class LearnedConfig:
     max_proposals: int = 200
     dedupe_iou: float = 0.75
     threads: int = 1
-    objectness: bool = False
+    objectness: bool = True
 
     def __post_init__(self):
         if not self.widths or min(self.widths) < MULTIPLE or self.max_proposals < 1 or self.merge_gap < 0:
