@@ -8,9 +8,9 @@ distance map inside the foreground; every region at every level and scale is a c
 SAM's automatic generator gives several granularities), and so is the union of two nearby regions of similar
 colour (an object cut in two by its texture or by an occluder). Candidates are ranked, de-duplicated by
 mask IoU and capped. A region's heuristic score is its mean foreground probability times its peak interior
-distance; by default (`LearnedConfig.objectness`) the learned objectness model (`objectness.py`) scores it
-from that and a few more numbers of the maps. The weights ship with the package (`proposals/weights/`, sha256 in
-`weights.SHIPPED`); nothing is downloaded.
+distance; with `LearnedConfig.objectness` (`--learned-objectness`) the learned objectness model
+(`objectness.py`) scores it from that and a few more numbers of the maps. The weights ship with the package
+(`proposals/weights/`, sha256 in `weights.SHIPPED`); nothing is downloaded.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..errors import CnosError
-from ..stages import StageSpec
+from ..stages import Option, StageSpec
 from .base import Proposer, check_image, resize_to_width
 from .objectness import Objectness, region_features
 
@@ -52,7 +52,7 @@ class LearnedConfig:
     dedupe_iou: a candidate whose mask IoU with a better one reaches this is dropped.
     threads: torch CPU threads for the network (1 is fastest on a loaded machine).
     objectness: rank (and score) the candidates by the learned objectness model (`objectness.py`, weights
-        shipped beside the network's); False: by the heuristic score.
+        shipped beside the network's); False (the default): by the heuristic score.
     """
 
     widths: tuple[int, ...] = (320, 480, 640)
@@ -67,7 +67,7 @@ class LearnedConfig:
     max_proposals: int = 200
     dedupe_iou: float = 0.75
     threads: int = 1
-    objectness: bool = True
+    objectness: bool = False
 
     def __post_init__(self):
         if not self.widths or min(self.widths) < MULTIPLE or self.max_proposals < 1 or self.merge_gap < 0:
@@ -260,7 +260,8 @@ def decode(maps: list[tuple[np.ndarray, np.ndarray]], image: np.ndarray, config:
     """The proposals' regions, best first: `candidates` scored by `objectness` (when given), then `select`."""
     regions = candidates(maps, image, config, scales, describe=objectness is not None)
     if objectness is not None and regions:
-        for region, score in zip(regions, objectness(np.stack([r.features for r in regions])), strict=True):
+        features = np.stack([region.features for region in regions if region.features is not None])
+        for region, score in zip(regions, objectness(features), strict=True):
             region.score = float(score)
     return select(regions, config)
 
@@ -317,4 +318,8 @@ def build_learned_proposer(weights=None, device: str = "cpu", config: LearnedCon
     return LearnedProposer(net.to(device), digest, config, Objectness.load() if config.objectness else None)
 
 
-SPEC = StageSpec(name="learned", build=build_learned_proposer, config=LearnedConfig)
+SPEC = StageSpec(
+    name="learned", build=build_learned_proposer, config=LearnedConfig,
+    options=(Option("--learned-objectness", "objectness",
+                    "--proposals learned ranks its candidates by the learned objectness score"),),
+)

@@ -41,7 +41,7 @@ def region_features(crop: np.ndarray, top: int, left: int, foreground: np.ndarra
     mask[top - t:top - t + rows, left - lft:left - lft + cols] = crop
     fg, inner = foreground[t:b, lft:r], interior[t:b, lft:r]
     inside = mask[top - t:top - t + rows, left - lft:left - lft + cols]
-    border = cv2.subtract(inside, cv2.erode(inside, _BORDER_KERNEL, borderType=cv2.BORDER_CONSTANT, borderValue=0))
+    border = cv2.subtract(inside, cv2.erode(inside, _BORDER_KERNEL, borderType=cv2.BORDER_CONSTANT, borderValue=(0.0,)))
     ring = cv2.subtract(cv2.dilate(mask, _RING_KERNEL), mask)
     in_window = inner[top - t:top - t + rows, left - lft:left - lft + cols]
     area = cv2.countNonZero(inside)

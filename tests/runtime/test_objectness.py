@@ -103,15 +103,15 @@ def test_the_shipped_objectness_weights_load_with_their_sha256_and_tampered_ones
         Objectness.load()
 
 
-def test_the_learned_proposer_ranks_by_the_shipped_objectness_unless_told_not_to():
+def test_the_learned_proposer_ranks_by_the_shipped_objectness_when_asked():
     from cnos_runtime.proposals import build_proposer
 
     rng = np.random.default_rng(2)
     image = (rng.random((240, 320, 3)) * 40 + 100).astype(np.uint8)
     image[40:120, 50:150] = (200, 40, 40)
     image[130:200, 180:290] = (40, 60, 200)
-    off = build_proposer("learned", config=LearnedConfig(widths=(160, 320), objectness=False))
-    on = build_proposer("learned", config=LearnedConfig(widths=(160, 320)))
+    off = build_proposer("learned", config=LearnedConfig(widths=(160, 320)))
+    on = build_proposer("learned", config=LearnedConfig(widths=(160, 320), objectness=True))
     plain, scored = off(image), on(image)
     assert len(scored) >= 1 and on.objectness is not None and off.objectness is None
     scores = scored.scores.tolist()

@@ -100,3 +100,13 @@ def test_a_numeric_option_is_parsed_as_its_fields_type():
         parser.parse_args(["--classical-width", "wide"])
     with pytest.raises(CnosError, match="input_width must be >= 16"):
         PROPOSERS["classical"].config_from(parser.parse_args(["--classical-width", "8"]))
+
+
+def test_a_boolean_option_switches_its_field_on():
+    from cnos_runtime.proposals.learned import LearnedConfig
+
+    parser = argparse.ArgumentParser()
+    add_options(parser, PROPOSERS.values())
+    assert PROPOSERS["learned"].config_from(parser.parse_args([])) == LearnedConfig()
+    on = PROPOSERS["learned"].config_from(parser.parse_args(["--learned-objectness"]))
+    assert on == LearnedConfig(objectness=True) and not LearnedConfig().objectness
