@@ -14,7 +14,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from ..errors import CnosError
@@ -32,6 +31,8 @@ def region_features(crop: np.ndarray, top: int, left: int, foreground: np.ndarra
     """The FEATURES (float32) of the bool `crop` at (top, left) of the float32 probability maps `foreground`
     and `interior` (of one size), its heuristic `score`; `scale`: the width the maps came from over the
     largest width."""
+    import cv2  # here: the CLI imports the stage modules to build its parser
+
     height, width = foreground.shape
     rows, cols = crop.shape
     bottom, right = top + rows, left + cols
