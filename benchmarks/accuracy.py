@@ -23,6 +23,7 @@ its row checks the plumbing and gives the time, its AP says nothing about SAM 2.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import os
 import sys
 import time
@@ -189,6 +190,25 @@ class Replay:
         return self.proposals[scene_id, image_id]
 
 
+class ReusedPoses(PoseStage):
+    """The pose stage with a memory of the poses it computed, shared by the scorings of one proposer: they pose
+    mostly the same masks, and a pose depends only on its object, mask, template order, depth and K, so each
+    is computed once. The AP is the one PoseStage gives; the pose seconds are those of the first scoring."""
+
+    def __init__(self, *args, memory: dict, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.memory = memory
+
+    def estimate(self, obj_id, order, crop, offset, K, shape, depth):
+        key = (int(obj_id), tuple(int(value) for value in offset), shape,
+               hashlib.blake2b(b"".join(np.ascontiguousarray(array).tobytes()
+                                        for array in (crop, order, K, depth) if array is not None)).hexdigest(),
+               depth is None)
+        if key not in self.memory:
+            self.memory[key] = super().estimate(obj_id, order, crop, offset, K, shape, depth)
+        return self.memory[key]
+
+
 def median(values) -> float:
     return float(np.median(values)) if len(values) else float("nan")
 
@@ -235,6 +255,7 @@ def scoring_rows(work: Path, scene: str, bank, descriptor, args, pose_models=Non
             proposed[scene_id, im_id] = proposer(image, depth=depth, K=K, scene_id=scene_id, image_id=im_id)
             walls.append(time.perf_counter() - wall)
             cpus.append(time.process_time() - cpu)
+        memory = {}  # poses shared by the scorings (ReusedPoses)
         for scoring in args.scorings:
             segmenter = Segmenter(bank, Replay(proposed), descriptor, segmenter_config(scoring))
             method = f"bench-{proposer_name.replace('+', 'plus')}{scoring}"
@@ -242,7 +263,8 @@ def scoring_rows(work: Path, scene: str, bank, descriptor, args, pose_models=Non
                                                      work / f"{method}_{dataset.name}-test.json")
             verified, pose_seconds = None, None
             if pose_models is not None:
-                segmenter.pose = PoseStage(bank, descriptor, pose_models, PoseConfig(verify=True, objects=args.objects))
+                segmenter.pose = ReusedPoses(bank, descriptor, pose_models,
+                                             PoseConfig(verify=True, objects=args.objects), memory=memory)
                 verified, posed, _ = segmentation_ap(segmenter, frames, layout,
                                                      work / f"{method}verify_{dataset.name}-test.json")
                 pose_seconds = median(posed["pose"])

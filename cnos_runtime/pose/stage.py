@@ -88,8 +88,7 @@ class PoseStage:
         for index, options in enumerate(self.candidates(image, detections)):
             crop = detections.regions.crops[index].numpy()
             offset = detections.regions.offsets[index].tolist()
-            posed = [estimate_pose(self.models[obj_id], order, crop, offset, K, shape, depth, self.config)
-                     for obj_id, order, _ in options]
+            posed = [self.estimate(obj_id, order, crop, offset, K, shape, depth) for obj_id, order, _ in options]
             best = chosen_object([estimate.score for estimate in posed], self.config.relabel_margin)
             estimates.append(posed[best])
             orders.append(options[best][1])
@@ -106,6 +105,12 @@ class PoseStage:
         detections.timings["pose"] = time.perf_counter() - start
         return detections
 
+    def estimate(self, obj_id: int, order: np.ndarray, crop: np.ndarray, offset, K: np.ndarray,
+                 shape: tuple[int, int], depth: np.ndarray | None) -> PoseEstimate:
+        """The pose of one mask (its crop at xyxy `offset`) as object `obj_id`, from its templates `order`
+        (descriptor similarity, best first): `estimate.estimate_pose` with the stage's config."""
+        return estimate_pose(self.models[int(obj_id)], order, crop, offset, K, shape, depth, self.config)
+
     def in_source_frame(self, estimate: PoseEstimate, obj_id) -> PoseEstimate:
         """The estimate with R, t of the source model (the file onboarded), not the pack's."""
         R, t = self.models[int(obj_id)].source_pose(estimate.R, estimate.t)
@@ -118,10 +123,10 @@ class PoseStage:
 
         outputs, sources = [], []
         for index, (estimate, order) in enumerate(zip(estimates, orders, strict=True)):
-            model = self.models[int(detections.obj_ids[index])]
+            obj_id = int(detections.obj_ids[index])
 
-            def pose_again(crop, offset, model=model, order=order):
-                return estimate_pose(model, order, crop, offset, K, shape, depth, self.config)
+            def pose_again(crop, offset, obj_id=obj_id, order=order):
+                return self.estimate(obj_id, order, crop, offset, K, shape, depth)
 
             for output in verified_masks(detections.regions.crops[index].numpy(),
                                          detections.regions.offsets[index].tolist(), estimate, pose_again,
