@@ -32,6 +32,28 @@ def default_sigint():
     signal.signal(signal.SIGINT, previous)
 
 
+# Folders whose every test carries a mark (added by the folder's conftest).
+FOLDER_MARKS = {REPO_ROOT / "tests" / "e2e": "slow", REPO_ROOT / "tests" / "addon": "blender"}
+
+
+def pytest_ignore_collect(collection_path, config):
+    """Do not even import a FOLDER_MARKS folder that `-m` deselects whatever other marks its tests have (the
+    unit tier's `-m "not slow and not blender"`): each test process would import bpy and the e2e modules."""
+    mark, expression = FOLDER_MARKS.get(collection_path), config.getoption("markexpr")
+    if mark is None or not expression:
+        return None
+    try:
+        from _pytest.mark.expression import Expression
+    except ImportError:  # pytest's own -m parser moved: collect as usual
+        return None
+    compiled = Expression.compile(expression)
+    def carries(extra: set[str]):
+        return lambda name, /, **_: name == mark or name in extra
+
+    others = set(FOLDER_MARKS.values()) - {mark}
+    return None if any(compiled.evaluate(carries(extra)) for extra in (set(), others)) else True
+
+
 SLOW_TIMEOUT_S = 1200  # a `slow` test renders or runs models end to end; every other test has pyproject's 120 s
 
 

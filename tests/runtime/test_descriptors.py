@@ -115,6 +115,7 @@ def test_loads_official_meta_checkpoint(tmp_path):
     assert not torch.allclose(descriptor(random_crops(1)), random(random_crops(1)))
 
 
+@pytest.mark.slow  # a ViT-g block at 518 px; the ViT-S checkpoint tests are fast
 def test_loads_meta_vitg14_swiglu_names(tmp_path):
     state = meta_checkpoint("vit_giant_patch14_dinov2", 1536, depth=1)
     assert "blocks.0.mlp.w12.weight" in state and "blocks.0.mlp.fc1.weight" not in state

@@ -9,8 +9,8 @@ its file), its boxes in core/bop_format.py and its commit protocol in core/swap.
 import ast
 import importlib.util
 import json
+import os
 import re
-import subprocess
 import sys
 from pathlib import Path
 
@@ -202,9 +202,19 @@ def folder_state(folder: Path) -> dict[str, str]:
 
 
 def crash_commit(side: str, pack_dir: Path, point: str) -> None:
-    crashed = subprocess.run([sys.executable, "-c", CRASHING_COMMIT, side, str(pack_dir), point], cwd=REPO,
-                             capture_output=True, text=True, timeout=120)
-    assert crashed.returncode == (0 if point == "none" else 9), crashed.stderr
+    """Run CRASHING_COMMIT in a forked child process (this one's modules already imported), which dies at
+    `point` with exit status 9 as a killed writer would, or commits and exits 0."""
+    child = os.fork()
+    if child == 0:  # the child: never returns into pytest
+        status = 1
+        try:
+            sys.argv = ["-c", side, str(pack_dir), point]
+            exec(CRASHING_COMMIT, {"__name__": "__main__"})
+            status = 0
+        finally:
+            os._exit(status)
+    _, wait_status = os.waitpid(child, 0)
+    assert os.waitstatus_to_exitcode(wait_status) == (0 if point == "none" else 9)
 
 
 @pytest.mark.parametrize("point", CRASH_POINTS)

@@ -91,6 +91,7 @@ def test_sam_checkpoint_with_wrong_keys_is_refused(tmp_path):
         build_proposer("sam", weights=checkpoint, config=SamConfig(model_type="vit_b"))
 
 
+@pytest.mark.slow  # two ViT-B SAMs and a 360 MB checkpoint; test_sam_checkpoint_with_wrong_keys_is_refused is fast
 def test_sam_loads_an_official_format_checkpoint(tmp_path):
     from segment_anything import sam_model_registry
 
