@@ -135,6 +135,7 @@ def test_a_mosaic_keeps_every_instance_at_half_size_with_its_own_label():
     assert (tiled.labels[45:65, 70:90] == 5).all() and (tiled.rgb[40:, 60:] == 150).all()
 
 
+@pytest.mark.slow  # runs the network over renders and fits; the fit, features and labels have fast tests above
 def test_training_collects_labelled_candidates_and_exports_a_loadable_model(tmp_path):
     import json
 
