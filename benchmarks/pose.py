@@ -140,6 +140,18 @@ def print_table(title: str, rows: list[tuple]) -> None:
               f"{mean(steps['image_cpu']):.2f} | {load:.2f} |", flush=True)
 
 
+def pose_and_score(work: Path, templates: tuple, args, detected: list, frames: dict, row: tuple, dataset_name: str,
+                   evaluated: Path) -> tuple[dict, int, dict]:
+    """Pose `detected` as `row` = (proposer, mode, refine) asks, write WORK/benchPROPOSERMODE{refined,coarse}_
+    DATASET-test.csv and score it on `evaluated`: (AR and its parts, poses written, step seconds)."""
+    (bank, descriptor, pose_models), (proposer_name, mode, refine) = templates, row
+    stage = PoseStage(bank, descriptor, pose_models, PoseConfig(refine=refine, objects=args.objects))
+    pose, steps = pose_rows(stage, detected, frames, mode == "depth")
+    method = f"bench{proposer_name.replace('+', 'plus')}{mode}{'refined' if refine else 'coarse'}"
+    csv = write_pose_results(work / f"{method}_{dataset_name}-test.csv", pose)
+    return pose_ar(csv, evaluated), len(pose), steps
+
+
 def scenes_table(work: Path, args) -> None:
     descriptor = build_descriptor("efficientnet_lite0")
     rows = []
@@ -167,12 +179,9 @@ def scenes_table(work: Path, args) -> None:
                 for mode, refine in MODES:
                     if (mode == "depth") != use_depth or mode_name(mode, refine) not in args.modes:
                         continue
-                    stage = PoseStage(bank, descriptor, pose_models, PoseConfig(refine=refine, objects=args.objects))
-                    pose, steps = pose_rows(stage, detected, frames, use_depth)
-                    method = f"bench{proposer_name.replace('+', 'plus')}{mode}{'refined' if refine else 'coarse'}"
-                    csv = write_pose_results(work / f"{method}_lmo-test.csv", pose)
-                    ar = pose_ar(csv, evaluated)
-                    rows.append((scene, proposer_name, mode, refine, ar, len(pose), steps, os.getloadavg()[0]))
+                    ar, posed, steps = pose_and_score(work, (bank, descriptor, pose_models), args, detected, frames,
+                                                      (proposer_name, mode, refine), dataset.name, evaluated)
+                    rows.append((scene, proposer_name, mode, refine, ar, posed, steps, os.getloadavg()[0]))
                     print(f"  {scene} {proposer_name} {mode} refine={refine}: AR {ar['AR']:.3f}", flush=True)
     print_table(f"pose AR on the rendered scenes ({args.images} images each, {args.views}-view templates, "
                 "efficientnet_lite0, sam6d scoring); seconds per detection (wall; refine CPU = refine wall x the "
@@ -246,13 +255,10 @@ def lmo_rows(data: str, work: Path, args, templates: tuple, frames: dict, datase
         for refine in (True, False):
             if mode_name(mode, refine) not in args.modes:
                 continue
-            stage = PoseStage(bank, descriptor, pose_models, PoseConfig(refine=refine, objects=args.objects))
-            pose, steps = pose_rows(stage, detected, frames, use_depth)
-            method = f"bench{proposer_name.replace('+', 'plus')}{mode}{'refined' if refine else 'coarse'}"
-            csv = write_pose_results(work / f"{method}_lmo-test.csv", pose)
-            ar = pose_ar(csv, dataset)
+            ar, posed, steps = pose_and_score(work, templates, args, detected, frames, (proposer_name, mode, refine),
+                                              "lmo", dataset)
             per_object[proposer_name, refine] = ar["per_object"]
-            rows.append((data, proposer_name, mode, refine, ar, len(pose), steps, os.getloadavg()[0]))
+            rows.append((data, proposer_name, mode, refine, ar, posed, steps, os.getloadavg()[0]))
             print(f"  {data} {proposer_name} {mode} refine={refine}: AR {ar['AR']:.3f}", flush=True)
     return rows, found, per_object
 
