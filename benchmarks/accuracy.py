@@ -58,7 +58,7 @@ from cnos_runtime.evaluation import evaluate  # noqa: E402
 from cnos_runtime.images import load_rgb  # noqa: E402
 from cnos_runtime.infer_bop import target_images  # noqa: E402
 from cnos_runtime.memory import fix_mmap_threshold  # noqa: E402
-from cnos_runtime.pose.config import PoseConfig  # noqa: E402
+from cnos_runtime.pose.config import PoseConfig, objects_fields  # noqa: E402
 from cnos_runtime.pose.models import load_models  # noqa: E402
 from cnos_runtime.pose.stage import PoseStage  # noqa: E402
 from cnos_runtime.preprocess import geometry_boxes, proposal_image  # noqa: E402
@@ -264,7 +264,7 @@ def scoring_rows(work: Path, scene: str, bank, descriptor, args, pose_models=Non
             verified, pose_seconds = None, None
             if pose_models is not None:
                 segmenter.pose = ReusedPoses(bank, descriptor, pose_models,
-                                             PoseConfig(verify=True, objects=args.objects), memory=memory)
+                                             PoseConfig(verify=True, **objects_fields(args.objects)), memory=memory)
                 verified, posed, _ = segmentation_ap(segmenter, frames, layout,
                                                      work / f"{method}verify_{dataset.name}-test.json")
                 pose_seconds = median(posed["pose"])
@@ -364,8 +364,9 @@ def main() -> int:
                         help="descriptors of the ablation table")
     parser.add_argument("--verify", action="store_true",
                         help="the scoring table also gets the AP with masks verified by the posed model")
-    parser.add_argument("--objects", type=int, default=PoseConfig().objects,
-                        help="with --verify, PoseConfig.objects: candidate objects each detection is posed as")
+    parser.add_argument("--objects", type=int,
+                        help="with --verify, PoseConfig.objects and rgb_objects: candidate objects each detection "
+                             "is posed as (default: PoseConfig's, 2 with depth and 1 RGB only)")
     parser.add_argument("--sam2", choices=SAM2_MODEL_TYPES,
                         help="the ablation table also gets SAM 2 proposals (random weights)")
     args = parser.parse_args()

@@ -49,7 +49,7 @@ from cnos_runtime.descriptors import build_descriptor  # noqa: E402
 from cnos_runtime.images import load_rgb  # noqa: E402
 from cnos_runtime.infer_bop import target_images  # noqa: E402
 from cnos_runtime.memory import fix_mmap_threshold  # noqa: E402
-from cnos_runtime.pose.config import PoseConfig  # noqa: E402
+from cnos_runtime.pose.config import PoseConfig, objects_fields  # noqa: E402
 from cnos_runtime.pose.models import load_models  # noqa: E402
 from cnos_runtime.pose.stage import PoseStage  # noqa: E402
 from cnos_runtime.pose_results import PoseRow, write_pose_results  # noqa: E402
@@ -145,7 +145,7 @@ def pose_and_score(work: Path, templates: tuple, args, detected: list, frames: d
     """Pose `detected` as `row` = (proposer, mode, refine) asks, write WORK/benchPROPOSERMODE{refined,coarse}_
     DATASET-test.csv and score it on `evaluated`: (AR and its parts, poses written, step seconds)."""
     (bank, descriptor, pose_models), (proposer_name, mode, refine) = templates, row
-    stage = PoseStage(bank, descriptor, pose_models, PoseConfig(refine=refine, objects=args.objects))
+    stage = PoseStage(bank, descriptor, pose_models, PoseConfig(refine=refine, **objects_fields(args.objects)))
     pose, steps = pose_rows(stage, detected, frames, mode == "depth")
     method = f"bench{proposer_name.replace('+', 'plus')}{mode}{'refined' if refine else 'coarse'}"
     csv = write_pose_results(work / f"{method}_{dataset_name}-test.csv", pose)
@@ -337,8 +337,9 @@ def main() -> int:
     parser.add_argument("--modes", default=",".join(mode_name(*mode) for mode in MODES),
                         help="rows of the tables, comma-separated, of depth-refined, depth-coarse, rgb-refined, "
                              "rgb-coarse")
-    parser.add_argument("--objects", type=int, default=PoseConfig().objects,
-                        help="PoseConfig.objects: candidate objects each detection is posed as")
+    parser.add_argument("--objects", type=int,
+                        help="PoseConfig.objects and rgb_objects: candidate objects each detection is posed as "
+                             "(default: PoseConfig's, 2 with depth and 1 RGB only)")
     parser.add_argument("--lmo-pack", type=Path, help="an LM-O template pack (default: onboarded into WORK)")
     args = parser.parse_args()
     args.scenes, args.proposers, args.modes = args.scenes.split(","), args.proposers.split(","), args.modes.split(",")

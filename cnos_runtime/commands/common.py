@@ -54,9 +54,10 @@ def add_segmenter_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--verify", action="store_true",
                         help="with --pose: the posed model fixes the masks (grows partial ones, splits merged "
                              "ones) and weights the scores")
-    parser.add_argument("--pose-objects", type=int, default=1, metavar="N",
+    parser.add_argument("--pose-objects", type=int, metavar="N",
                         help="with --pose: pose each detection as its N most similar objects and relabel it where "
-                             "another object's pose verifies clearly better (about N times the pose time)")
+                             "another object's pose verifies clearly better (about N times the pose time; "
+                             "default 2 with depth, 1 RGB only)")
 
 
 def segmenter_recipe(args: argparse.Namespace, proposer_config=None) -> SegmenterRecipe:
@@ -78,22 +79,30 @@ def segmenter_from_args(args: argparse.Namespace, bank: Bank, proposer_config=No
 
 def with_pose(args: argparse.Namespace, segmenter: Segmenter, bank: Bank) -> Segmenter:
     """The segmenter with the pose stage that --pose / --verify ask for (none without --pose)."""
-    if args.pose:
-        from ..pose.config import PoseConfig
+    config = pose_config(args)
+    if config is not None:
         from ..pose.stage import PoseStage
 
-        config = PoseConfig(verify=args.verify, objects=args.pose_objects)
         segmenter.pose = PoseStage.for_bank(bank, segmenter.descriptor, config)
     return segmenter
+
+
+def pose_config(args: argparse.Namespace):
+    """The PoseConfig that --pose, --verify and --pose-objects describe (None without --pose)."""
+    if not args.pose:
+        return None
+    from ..pose.config import PoseConfig, objects_fields
+
+    return PoseConfig(verify=args.verify, **objects_fields(args.pose_objects))
 
 
 def check_pose_arguments(args: argparse.Namespace) -> None:
     """--verify and --pose-objects need --pose; --pose-objects is >= 1."""
     from ..errors import CnosError
 
-    if (args.verify or args.pose_objects != 1) and not args.pose:
+    if (args.verify or args.pose_objects is not None) and not args.pose:
         raise CnosError("--verify and --pose-objects need --pose: they act on the posed models")
-    if args.pose_objects < 1:
+    if args.pose_objects is not None and args.pose_objects < 1:
         raise CnosError(f"--pose-objects must be >= 1, got {args.pose_objects}")
 
 

@@ -28,6 +28,7 @@ from .common import (
     check_outputs,
     check_pose_arguments,
     overlay_from_args,
+    pose_config,
     segmenter_recipe,
     with_pose,
 )
@@ -93,10 +94,11 @@ def checkpoint_settings(args: argparse.Namespace) -> dict:
         raise CnosError(f"{args.bank}: bank file not found")
     stat = bank.stat()
     built = flattened(dataset_recipe(args, layout).settings())
+    pose = pose_config(args)
+    pose_settings = None if pose is None else dataclasses.asdict(pose)
     settings = {"dataset": str(Path(args.dataset).resolve()), "split": args.split, "targets": args.targets,
                 "bank": str(bank), "bank_size": stat.st_size, "bank_mtime_ns": stat.st_mtime_ns,
-                "descriptor": args.descriptor, "sensor": args.sensor, "pose": args.pose, "verify": args.verify,
-                "pose_objects": args.pose_objects, **built,
+                "descriptor": args.descriptor, "sensor": args.sensor, **flattened({"pose": pose_settings}), **built,
                 "overlays": None if args.vis is None else dataclasses.asdict(overlay_from_args(args))}
     return json.loads(json.dumps(settings))  # as read back from settings.json (tuples are lists there)
 

@@ -17,9 +17,10 @@ class PoseConfig:
     verify_samples: pixels per render when hypotheses are compared; search_samples / search_evaluations:
     pixels per render and renders of the RGB-only search;
     verify: let the posed model fix the masks (see `pose.masks`);
-    objects: how many candidate objects each detection is posed as (its label and the most similar others by
-    the mean of their `top_views` best template similarities); the label changes where another object's pose
-    verification score beats the label's by more than `relabel_margin`."""
+    objects / rgb_objects: how many candidate objects each detection is posed as, with depth / RGB only (its
+    label and the most similar others by the mean of their `top_views` best template similarities); the label
+    changes where another object's pose verification score beats the label's by more than `relabel_margin`
+    (depth tells objects apart; a silhouette hardly does, so RGB only poses the label alone)."""
 
     hypotheses: int = 5
     refine: bool = True
@@ -32,20 +33,27 @@ class PoseConfig:
     search_samples: int = 1600
     search_evaluations: int = 160
     verify: bool = False
-    objects: int = 1
+    objects: int = 2
+    rgb_objects: int = 1
     top_views: int = 5
     relabel_margin: float = 0.05
 
     def __post_init__(self) -> None:
         samples = (self.verify_samples, self.screen_samples, self.search_samples)
         counts = (self.hypotheses, self.search_evaluations, self.turns, self.screen_keep, self.objects,
-                  self.top_views)
+                  self.rgb_objects, self.top_views)
         if min(counts) < 1 or min(samples) < 16:
-            raise CnosError(f"PoseConfig: hypotheses, search_evaluations, turns, screen_keep, objects and top_views "
-                            f"must be >= 1 and the samples >= 16, got {counts} and {samples}")
+            raise CnosError(f"PoseConfig: hypotheses, search_evaluations, turns, screen_keep, objects, rgb_objects "
+                            f"and top_views must be >= 1 and the samples >= 16, got {counts} and {samples}")
         if not 0 < self.depth_tolerance < 1 or self.margin < 0 or self.relabel_margin < 0:
             raise CnosError(f"PoseConfig: depth_tolerance must be in (0, 1) and margin and relabel_margin >= 0, "
                             f"got {self.depth_tolerance}, {self.margin}, {self.relabel_margin}")
+
+
+def objects_fields(count: int | None) -> dict:
+    """PoseConfig fields that pose each detection as `count` candidate objects with and without depth (None: the
+    defaults)."""
+    return {} if count is None else {"objects": count, "rgb_objects": count}
 
 
 @dataclass(frozen=True)

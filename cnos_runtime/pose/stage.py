@@ -1,10 +1,10 @@
 """The pose stage on a Segmenter's Detections: ranks each detection's templates by descriptor similarity, poses
-it (`estimate.estimate_pose`) as its labelled object and, with `PoseConfig.objects` > 1, as the objects its
-descriptor resembles most, relabelling it where another object's pose verifies clearly better (its score then
-scaled by that object's descriptor similarity relative to the label's, at most 1), and, with
-`PoseConfig.verify`, lets the posed model fix the masks (`masks.verified_masks`). The Detections come back with
-`poses` (one PoseEstimate per detection, posing the model file the user onboarded: `ObjectModel.source_pose`)
-and a `pose` stage time (new Detections: the input is left as it was)."""
+it (`estimate.estimate_pose`) as its labelled object and as the objects its descriptor resembles most (as many as
+`PoseConfig.objects` with depth, `rgb_objects` without), relabelling it where another object's pose verifies
+clearly better (its score then scaled by that object's descriptor similarity relative to the label's, at most 1),
+and, with `PoseConfig.verify`, lets the posed model fix the masks (`masks.verified_masks`). The Detections come
+back with `poses` (one PoseEstimate per detection, posing the model file the user onboarded:
+`ObjectModel.source_pose`) and a `pose` stage time (new Detections: the input is left as it was)."""
 
 from __future__ import annotations
 
@@ -55,10 +55,10 @@ class PoseStage:
         """The stage with the models of the bank's pack (or `pack`)."""
         return cls(bank, descriptor, load_models(pack or bank_pack(bank), bank.obj_ids), config)
 
-    def candidates(self, image: np.ndarray, detections) -> list[list[tuple[int, np.ndarray, float]]]:
-        """Each detection's candidate objects as (obj_id, its template views most similar descriptor first, its
-        similarity: the mean of its `top_views` best template similarities, as CNOS scores): the labelled
-        object first, then the `objects` - 1 others most similar."""
+    def candidates(self, image: np.ndarray, detections, count: int) -> list[list[tuple[int, np.ndarray, float]]]:
+        """Each detection's `count` candidate objects as (obj_id, its template views most similar descriptor
+        first, its similarity: the mean of its `top_views` best template similarities, as CNOS scores): the
+        labelled object first, then the others most similar."""
         if len(detections) == 0:
             return []
         preprocess = self.bank.preprocess_config
@@ -75,7 +75,7 @@ class PoseStage:
             labelled = self.obj_index[int(obj_id)]
             others = [int(i) for i in torch.argsort(support[index], descending=True).tolist() if i != labelled]
             found.append([(obj_ids[i], torch.argsort(similarity[index, i], descending=True).numpy(),
-                           float(support[index, i])) for i in [labelled, *others][:self.config.objects]])
+                           float(support[index, i])) for i in [labelled, *others][:count]])
         return found
 
     def __call__(self, image: np.ndarray, detections, depth: np.ndarray | None, K) -> object:
@@ -85,7 +85,8 @@ class PoseStage:
         start = time.perf_counter()
         shape = (int(image.shape[0]), int(image.shape[1]))
         estimates, orders, obj_ids, factors = [], [], [], []
-        for index, options in enumerate(self.candidates(image, detections)):
+        count = self.config.rgb_objects if depth is None else self.config.objects
+        for index, options in enumerate(self.candidates(image, detections, count)):
             crop = detections.regions.crops[index].numpy()
             offset = detections.regions.offsets[index].tolist()
             posed = [self.estimate(obj_id, order, crop, offset, K, shape, depth) for obj_id, order, _ in options]

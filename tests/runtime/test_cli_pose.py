@@ -110,10 +110,13 @@ def test_pose_needs_the_camera_and_verify_needs_pose(rgbd, bank_file, capsys):
 
 
 def test_pose_objects_reaches_the_pose_stage(bank_file):
-    segmenter = types.SimpleNamespace(descriptor=None, pose=None)
-    args = argparse.Namespace(pose=True, verify=True, pose_objects=2)
-    assert with_pose(args, segmenter, load_bank(bank_file)) is segmenter
-    assert segmenter.pose.config.objects == 2 and segmenter.pose.config.verify
+    bank = load_bank(bank_file)
+    for count, expected in ((None, (2, 1)), (3, (3, 3))):
+        segmenter = types.SimpleNamespace(descriptor=None, pose=None)
+        args = argparse.Namespace(pose=True, verify=True, pose_objects=count)
+        assert with_pose(args, segmenter, bank) is segmenter
+        config = segmenter.pose.config
+        assert (config.objects, config.rgb_objects) == expected and config.verify
 
 
 @pytest.mark.parametrize("damage, message", [("model", "no triangles"), ("pack", "template pack")])
@@ -173,8 +176,9 @@ def test_verify_splits_a_merged_detection_and_grows_a_partial_one(bank_file, tru
 
 def test_a_detection_labelled_as_another_object_is_relabelled_by_its_pose(truth, tmp_path):
     """A bank of the asymmetric object (1) and a plain bar (2); the whole mask of object 1 labelled 2: with
-    PoseConfig(objects=2) it is posed as both, object 1's pose verifies clearly better and wins, and its score
-    is scaled by at most 1; with objects=1 the label stays."""
+    depth and the default PoseConfig (objects 2) it is posed as both, object 1's pose verifies clearly better and
+    wins, and its score is scaled by at most 1; with objects=1 the label stays; RGB only the default poses the
+    label alone (rgb_objects 1)."""
     import open3d as o3d
     import torch
 
@@ -195,13 +199,15 @@ def test_a_detection_labelled_as_another_object_is_relabelled_by_its_pose(truth,
     image = shaded(depth)
     depth = np.where(mask, depth, WALL).astype(np.float32)
     descriptor = build_descriptor("efficientnet_lite0")
-    results = {}
-    for objects in (1, 2):
-        detections = Detections(MaskRegions.from_masks(torch.from_numpy(mask[None])), torch.tensor([[0.0, 0, 1, 1]]),
-                                torch.tensor([2]), torch.tensor([0.8]))
-        stage = PoseStage.for_bank(bank, descriptor, PoseConfig(objects=objects))
-        results[objects] = stage(image, detections, depth, K)
+    detections = Detections(MaskRegions.from_masks(torch.from_numpy(mask[None])), torch.tensor([[0.0, 0, 1, 1]]),
+                            torch.tensor([2]), torch.tensor([0.8]))
+    results, posed = {}, []
+    for config in (PoseConfig(objects=1), PoseConfig()):
+        stage = PoseStage.for_bank(bank, descriptor, config)
+        results[config.objects] = stage(image, detections, depth, K)
     assert results[1].obj_ids.tolist() == [2] and results[2].obj_ids.tolist() == [1]
+    stage.estimate = lambda obj_id, *rest: posed.append(obj_id) or results[1].poses[0]
+    assert stage(image, detections, None, K).obj_ids.tolist() == [2] and posed == [2]
     assert results[2].poses[0].score > results[1].poses[0].score + PoseConfig().relabel_margin
     assert rotation_angle(results[2].poses[0].R, R) < 10 and np.linalg.norm(results[2].poses[0].t - t) < 10
     assert 0 < float(results[2].scores[0]) <= 0.8 + 1e-6

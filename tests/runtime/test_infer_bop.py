@@ -99,6 +99,9 @@ def resume_settings(root, bank, out, *extra) -> dict:
     (["--proposals", "sam", "--sam-model", "vit_b"], ["--proposals", "sam"], "proposer_config"),
     (["--proposals", "classical"], ["--proposals", "classical", "--scoring", "sam6d"], "config"),
     (["--proposals", "classical"], ["--proposals", "classical", "--classical-width", "320"], "proposer_config"),
+    (["--proposals", "classical"], ["--proposals", "classical", "--pose"], "pose"),
+    (["--proposals", "classical", "--pose"], ["--proposals", "classical", "--pose", "--pose-objects", "1"],
+     "pose.objects"),
 ])
 def test_resume_refuses_checkpoints_made_with_another_model_or_precision(dataset_and_bank, tmp_path, first, second,
                                                                          changed):
