@@ -16,20 +16,24 @@ import ctypes
 import ctypes.util
 import functools
 
-M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc <malloc.h>
+M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_THRESHOLD = -1, -2, -3  # glibc <malloc.h>
 MMAP_THRESHOLD_BYTES = 16 << 20
 TRIM_THRESHOLD_BYTES = 32 << 20
+
+
+def mallopt(option: int, value: int) -> bool:
+    """glibc's mallopt(option, value); False where libc is not glibc or the value is refused."""
+    name = ctypes.util.find_library("c")
+    if name is None:
+        return False
+    try:
+        function = ctypes.CDLL(name).mallopt
+    except (OSError, AttributeError):
+        return False
+    return bool(function(option, value))
 
 
 @functools.cache
 def fix_mmap_threshold() -> bool:
     """Set glibc's mmap and trim thresholds once per process (no-op where libc is not glibc); True when set."""
-    name = ctypes.util.find_library("c")
-    if name is None:
-        return False
-    try:
-        mallopt = ctypes.CDLL(name).mallopt
-    except (OSError, AttributeError):
-        return False
-    return bool(mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)) and bool(mallopt(M_TRIM_THRESHOLD,
-                                                                                   TRIM_THRESHOLD_BYTES))
+    return mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES) and mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES)

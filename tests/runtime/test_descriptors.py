@@ -7,7 +7,6 @@ import urllib.error
 import numpy as np
 import pytest
 import skimage.data
-import timm
 import torch
 import torch.nn.functional as F
 
@@ -37,6 +36,8 @@ def meta_checkpoint(timm_name, dim, seed=1, **overrides):
 
 @functools.cache
 def _meta_state(timm_name, dim, seed, overrides):
+    import timm  # here, not at the top: a worker that runs no DINOv2 test never imports it (3 CPU-s)
+
     torch.manual_seed(seed)
     source = timm.create_model(timm_name, pretrained=False, img_size=518, num_classes=0, **dict(overrides))
     state = {}
