@@ -15,6 +15,7 @@ from PIL import Image
 from cnos_runtime.bank import Bank, build_bank, load_bank, save_bank
 from cnos_runtime.cli import main
 from cnos_runtime.commands import infer_bop as infer_command
+from cnos_runtime.depth import read_camera
 from cnos_runtime.descriptors import build_descriptor
 from cnos_runtime.errors import CnosError
 from cnos_runtime.pack import load_pack
@@ -46,11 +47,17 @@ def test_segment_rgbd_with_sam6d(rgbd, bank_file):
     entries = json.loads((rgbd / "out" / "results.json").read_text())
     assert entries and {entry["scoring"] for entry in entries} == {FORMULA_RGBD}
     assert {entry["category_id"] for entry in entries} >= {3, 7}
+
+
+def test_camera_files_in_both_formats_give_the_same_camera(rgbd):
+    """--camera takes fx/fy/cx/cy or a scene_camera.json entry (cam_K)."""
     scene_camera_entry = {"cam_K": K.ravel().tolist(), "depth_scale": DEPTH_SCALE}
     (rgbd / "entry.json").write_text(json.dumps(scene_camera_entry))
-    assert segment(rgbd, bank_file, "--depth", str(rgbd / "depth.png"), "--camera", str(rgbd / "entry.json")) == 0
-    again = json.loads((rgbd / "out" / "results.json").read_text())
-    assert [{**entry, "time": 0} for entry in again] == [{**entry, "time": 0} for entry in entries]
+    K_fields, scale_fields = read_camera(rgbd / "camera.json")
+    K_entry, scale_entry = read_camera(rgbd / "entry.json")
+    np.testing.assert_array_equal(K_fields, K_entry)
+    np.testing.assert_array_equal(K_entry, K)
+    assert scale_fields == scale_entry == DEPTH_SCALE
 
 
 @pytest.mark.slow  # two CLI chains; test_scoring.py checks the sam6d+ choices

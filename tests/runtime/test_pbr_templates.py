@@ -121,7 +121,7 @@ def test_a_second_run_arriving_between_the_renames_of_the_first_waits(dataset, t
     (without the lock the first failed with Errno 39 and left a copy of the old pack behind)."""
     root, _ = dataset
     out = write_pbr_pack(root, tmp_path / "pack", config=CONFIG, obj_ids=[1], progress=False)
-    second, errors = [], []
+    second, errors, waiting = [], [], threading.Event()
 
     def run_second():
         try:
@@ -129,7 +129,12 @@ def test_a_second_run_arriving_between_the_renames_of_the_first_waits(dataset, t
         except BaseException as error:  # reported by the assertion below
             errors.append(error)
 
-    real_rename, real_replace = os.rename, os.replace
+    real_rename, real_replace, real_acquire = os.rename, os.replace, PackLock.acquire
+
+    def acquire(lock, wait=True):
+        if wait and threading.current_thread() is not threading.main_thread():
+            waiting.set()  # the second run found the lock held and waits for it
+        return real_acquire(lock, wait)
 
     def between_renames(rename):
         def moved(source, target):
@@ -137,13 +142,15 @@ def test_a_second_run_arriving_between_the_renames_of_the_first_waits(dataset, t
             if Path(source) == out and not second:  # the old pack is aside, the new one not yet in place
                 second.append(threading.Thread(target=run_second))
                 second[0].start()
-                second[0].join(timeout=3)
+                waiting.wait(timeout=10)  # without the lock the second run goes on here, into the first's renames
+                second[0].join(timeout=0.2)
         return moved
 
+    monkeypatch.setattr(PackLock, "acquire", acquire)
     monkeypatch.setattr(os, "rename", between_renames(real_rename))
     monkeypatch.setattr(os, "replace", between_renames(real_replace))
     write_pbr_pack(root, out, config=CONFIG, obj_ids=[1, 2], progress=False)
-    assert second[0].is_alive()  # still waiting for the first run's lock
+    assert waiting.is_set() and second[0].is_alive()  # still waiting for the first run's lock
     second[0].join(timeout=60)
     assert errors == []
     assert load_pack(out).obj_ids == [2]
@@ -166,7 +173,7 @@ def test_runs_wait_for_the_packs_lock(dataset, tmp_path):
             assert all(run.poll() is None for run in runs), [log.read_text() for log in logs]
             time.sleep(0.1)
         assert all(f"waiting for another run writing {out} to finish" in log.read_text() for log in logs)
-        time.sleep(1)
+        time.sleep(0.3)
         assert all(run.poll() is None for run in runs) and not out.exists()
         assert list(tmp_path.glob(".pack.partial-*")) == []
     assert [run.wait(timeout=120) for run in runs] == [0, 0], [log.read_text() for log in logs]

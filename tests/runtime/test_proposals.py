@@ -126,8 +126,10 @@ def test_sam_never_unpickles_code(tmp_path):
 
 
 def test_classical_finds_both_objects():
+    """At the image's own width (the 640 px default would upsample this 320 px image 2x, at about 10x the CPU;
+    tests/e2e runs the default on rendered scenes)."""
     image, (disc, box) = two_object_image()
-    proposals = build_proposer("classical")(image)
+    proposals = build_proposer("classical", config=ClassicalConfig(input_width=image.shape[1]))(image)
     assert_well_formed(proposals, image)
     assert mask_iou(full_masks(proposals.regions), disc).max() >= 0.9
     assert mask_iou(full_masks(proposals.regions), box).max() >= 0.9
