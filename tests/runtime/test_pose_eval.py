@@ -1,7 +1,6 @@
 """`cnos eval-pose` and its parts: pose errors of known poses, the CPU depth renderer, the visibility and
-matching rules, bad input (one-line error, nothing written), and LM-O dev (real, RGB only) sanity figures."""
+matching rules, bad input (one-line error, nothing written); LM-O dev (real, RGB only): test_pose_conformance.py."""
 
-import json
 import shutil
 
 import helpers.pose_eval_dataset as ped  # noqa: E402
@@ -184,57 +183,3 @@ def test_some_depth_images_missing(dataset, tmp_path, capsys):
     assert run_cli(results, "--dataset", copy, "--out", tmp_path / "s.json") == 1
     one_line_error(capsys, str(missing), "VSD needs all of them")
     assert not (tmp_path / "s.json").exists()
-
-
-LMO_SHIFT = 10.0
-
-
-@pytest.fixture(scope="module")
-def lmo(shared_real, tmp_path_factory):
-    root, folder = shared_real / "lmo_dev", tmp_path_factory.mktemp("lmo")
-    return (root, ped.write_gt_results(root, folder / "cnosgt_lmo-test.csv"),
-            ped.write_gt_results(root, folder / "cnosshift10_lmo-test.csv", (LMO_SHIFT, 0.0, 0.0)))
-
-
-def test_lmo_dev_ground_truth_scores_one_and_says_vsd_needs_depth(lmo, capsys):
-    root, gt_results, _ = lmo
-    assert run_cli(gt_results, "--dataset", root) == 0
-    out = capsys.readouterr().out
-    assert "VSD not computed" in out and "depth" in out
-    scores = json.loads((gt_results.parent / "scores_cnosgt_lmo-test_pose.json").read_text())
-    assert scores["AR_MSSD"] == 1.0 and scores["AR_MSPD"] == 1.0
-    assert scores["AR_VSD"] is None and scores["AR"] is None
-    assert scores["counts"]["valid_gt"] == 717 and scores["counts"]["images"] == 100
-
-
-def test_lmo_dev_shift_gives_the_expected_drop(lmo):
-    """10 mm along x: MSSD = 10 mm and MSPD = fx * 10 / (nearest model point's Z) for every instance; the
-    expected AR counts the thresholds above them over the valid instances (computed here independently)."""
-    import trimesh
-
-    root, _, shifted = lmo
-    report = evaluate_poses(shifted, root, progress=False)
-    layout = bop_io.DatasetLayout(root)
-    info = bop_io.load_models_info(root / "models_eval" / "models_info.json")
-    scene_gt = bop_io.load_scene_gt(layout.scene_gt_path(2))
-    scene_info = bop_io.load_scene_gt_info(layout.scene_gt_info_path(2))
-    cameras = bop_io.load_scene_camera(layout.scene_camera_path(2))
-    points = {}
-    mssd, mspd = [], []
-    config = PoseEvalConfig()
-    for target in bop_io.load_targets(layout.targets_path()):
-        im_id, obj_id = target["im_id"], target["obj_id"]
-        ids = [i for i, gt in enumerate(scene_gt[im_id]) if gt["obj_id"] == obj_id]
-        for gt_id in sorted(ids, key=lambda i: -scene_info[im_id][i]["visib_fract"])[:target["inst_count"]]:
-            gt = scene_gt[im_id][gt_id]
-            if obj_id not in points:
-                points[obj_id] = np.asarray(trimesh.load(root / "models_eval" / f"obj_{obj_id:06d}.ply",
-                                                         process=False).vertices)
-            z_min = (points[obj_id] @ gt["cam_R_m2c"].T + gt["cam_t_m2c"])[:, 2].min()
-            pixels = cameras[im_id]["cam_K"][0, 0] * LMO_SHIFT / z_min
-            mssd.append(np.mean([LMO_SHIFT / info[obj_id]["diameter"] < th for th in config.mssd_thresholds]))
-            mspd.append(np.mean([pixels < th for th in config.mspd_thresholds]))
-    assert len(mssd) == 717
-    assert report.average_recall["mssd"] == pytest.approx(np.mean(mssd), abs=1e-12)
-    assert report.average_recall["mspd"] == pytest.approx(np.mean(mspd), abs=1e-12)
-    assert report.average_recall["mssd"] < 1.0 and report.average_recall["mspd"] < 1.0
