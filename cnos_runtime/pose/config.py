@@ -20,7 +20,9 @@ class PoseConfig:
     objects / rgb_objects: how many candidate objects each detection is posed as, with depth / RGB only (its
     label and the most similar others by the mean of their `top_views` best template similarities); the label
     changes where another object's pose verification score beats the label's by more than `relabel_margin`
-    (depth tells objects apart; a silhouette hardly does, so RGB only poses the label alone)."""
+    (depth tells objects apart; a silhouette hardly does, so RGB only poses the label alone); the other
+    candidates are posed only where the label's pose verifies at most `relabel_up_to` (1: always; 0.4-0.6 keep
+    the AR of the test scenes at 0.6-0.65x the pose CPU, docs/pose.md)."""
 
     hypotheses: int = 5
     refine: bool = True
@@ -37,6 +39,7 @@ class PoseConfig:
     rgb_objects: int = 1
     top_views: int = 5
     relabel_margin: float = 0.05
+    relabel_up_to: float = 1.0
 
     def __post_init__(self) -> None:
         samples = (self.verify_samples, self.screen_samples, self.search_samples)
@@ -45,9 +48,10 @@ class PoseConfig:
         if min(counts) < 1 or min(samples) < 16:
             raise CnosError(f"PoseConfig: hypotheses, search_evaluations, turns, screen_keep, objects, rgb_objects "
                             f"and top_views must be >= 1 and the samples >= 16, got {counts} and {samples}")
-        if not 0 < self.depth_tolerance < 1 or self.margin < 0 or self.relabel_margin < 0:
-            raise CnosError(f"PoseConfig: depth_tolerance must be in (0, 1) and margin and relabel_margin >= 0, "
-                            f"got {self.depth_tolerance}, {self.margin}, {self.relabel_margin}")
+        if not 0 < self.depth_tolerance < 1 or min(self.margin, self.relabel_margin, self.relabel_up_to) < 0:
+            raise CnosError(f"PoseConfig: depth_tolerance must be in (0, 1) and margin, relabel_margin and "
+                            f"relabel_up_to >= 0, got {self.depth_tolerance}, {self.margin}, {self.relabel_margin}, "
+                            f"{self.relabel_up_to}")
 
 
 def objects_fields(count: int | None) -> dict:

@@ -19,7 +19,8 @@ from .refine import Verification, icp, observed_points, quick_icp, silhouette_se
 class PoseEstimate:
     """Model-to-camera R (3, 3) and t (3,) mm (of the pack's model; `PoseStage` reports them of the source
     model); `score` the verification score in [0, 1]; `view` the template
-    the pose came from; `seconds` the coarse + refinement + verification time (`refine_seconds` of it)."""
+    the pose came from; `seconds` the coarse + refinement + verification time (`refine_seconds` of it; from
+    `PoseStage`, of all the candidate objects posed for the detection)."""
 
     R: np.ndarray
     t: np.ndarray

@@ -1,9 +1,10 @@
 """The pose stage on a Segmenter's Detections: ranks each detection's templates by descriptor similarity, poses
-it (`estimate.estimate_pose`) as its labelled object and as the objects its descriptor resembles most (as many as
+it (`estimate.estimate_pose`) as its labelled object and, where that pose verifies at most
+`PoseConfig.relabel_up_to`, as the objects its descriptor resembles most (as many candidates as
 `PoseConfig.objects` with depth, `rgb_objects` without), relabelling it where another object's pose verifies
-clearly better (its score then scaled by that object's descriptor similarity relative to the label's, at most 1),
-and, with `PoseConfig.verify`, lets the posed model fix the masks (`masks.verified_masks`). The Detections come
-back with `poses` (one PoseEstimate per detection, posing the model file the user onboarded:
+clearly better (its score then scaled by that object's descriptor similarity relative to the label's, at most
+1), and, with `PoseConfig.verify`, lets the posed model fix the masks (`masks.verified_masks`). The Detections
+come back with `poses` (one PoseEstimate per detection, posing the model file the user onboarded:
 `ObjectModel.source_pose`) and a `pose` stage time (new Detections: the input is left as it was)."""
 
 from __future__ import annotations
@@ -89,9 +90,13 @@ class PoseStage:
         for index, options in enumerate(self.candidates(image, detections, count)):
             crop = detections.regions.crops[index].numpy()
             offset = detections.regions.offsets[index].tolist()
-            posed = [self.estimate(obj_id, order, crop, offset, K, shape, depth) for obj_id, order, _ in options]
+            posed = [self.estimate(*options[0][:2], crop, offset, K, shape, depth)]
+            if posed[0].score <= self.config.relabel_up_to:  # else the label's pose verifies well enough
+                posed += [self.estimate(obj_id, order, crop, offset, K, shape, depth) for obj_id, order, _ in
+                          options[1:]]
             best = chosen_object([estimate.score for estimate in posed], self.config.relabel_margin)
-            estimates.append(posed[best])
+            estimates.append(dataclasses.replace(posed[best], seconds=sum(estimate.seconds for estimate in posed),
+                                                 refine_seconds=sum(estimate.refine_seconds for estimate in posed)))
             orders.append(options[best][1])
             obj_ids.append(options[best][0])
             factors.append(min(1.0, options[best][2] / max(options[0][2], 1e-6)))

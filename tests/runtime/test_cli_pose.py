@@ -202,10 +202,19 @@ def test_a_detection_labelled_as_another_object_is_relabelled_by_its_pose(truth,
     detections = Detections(MaskRegions.from_masks(torch.from_numpy(mask[None])), torch.tensor([[0.0, 0, 1, 1]]),
                             torch.tensor([2]), torch.tensor([0.8]))
     results, posed = {}, []
-    for config in (PoseConfig(objects=1), PoseConfig()):
+    for config in (PoseConfig(objects=1), PoseConfig(), PoseConfig(relabel_up_to=0.0)):
         stage = PoseStage.for_bank(bank, descriptor, config)
-        results[config.objects] = stage(image, detections, depth, K)
+        estimate = stage.estimate
+        stage.estimate = lambda obj_id, *rest, estimate=estimate: posed.append((obj_id, estimate(obj_id, *rest))) \
+            or posed[-1][1]
+        results[config.objects, config.relabel_up_to] = stage(image, detections, depth, K)
+        assert [obj_id for obj_id, _ in posed] == ([2] if config.objects == 1 or config.relabel_up_to == 0 else [2, 1])
+        assert results[config.objects, config.relabel_up_to].poses[0].seconds == pytest.approx(
+            sum(pose.seconds for _, pose in posed))  # the time of every candidate object posed
+        posed.clear()
+    results[1], results[2] = results[1, 1.0], results[2, 1.0]
     assert results[1].obj_ids.tolist() == [2] and results[2].obj_ids.tolist() == [1]
+    assert results[2, 0.0].obj_ids.tolist() == [2]  # a label whose pose verifies above relabel_up_to stays
     stage.estimate = lambda obj_id, *rest: posed.append(obj_id) or results[1].poses[0]
     assert stage(image, detections, None, K).obj_ids.tolist() == [2] and posed == [2]
     assert results[2].poses[0].score > results[1].poses[0].score + PoseConfig().relabel_margin
