@@ -21,8 +21,8 @@ class PoseConfig:
     label and the most similar others by the mean of their `top_views` best template similarities); the label
     changes where another object's pose verification score beats the label's by more than `relabel_margin`
     (depth tells objects apart; a silhouette hardly does, so RGB only poses the label alone); the other
-    candidates are posed only where the label's pose verifies at most `relabel_up_to` (1: always; 0.4-0.6 keep
-    the AR of the test scenes at 0.6-0.65x the pose CPU, docs/pose.md)."""
+    candidates are posed only where the label's pose verifies at most `relabel_up_to` (1: always; 0.4-0.6
+    keep nearly all of the AR of the test scenes at 0.5-0.65x the pose CPU, docs/pose.md)."""
 
     hypotheses: int = 5
     refine: bool = True
