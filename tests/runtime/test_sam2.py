@@ -29,10 +29,20 @@ def official_checkpoint(tmp_path_factory, tiny):
     return path
 
 
-def test_random_tiny_sam2_proposes_full_size_masks(tiny):
+@pytest.fixture(scope="module")
+def blocks():
+    """A 120 x 160 image of random 20 px blocks."""
     rng = np.random.default_rng(0)
-    image = np.kron(rng.integers(0, 256, (6, 8, 3)), np.ones((20, 20, 1))).astype(np.uint8)  # 120 x 160
-    proposals = Sam2Proposer(tiny, Sam2Config(model_type="hiera_t", **FAST))(image)
+    return np.kron(rng.integers(0, 256, (6, 8, 3)), np.ones((20, 20, 1))).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def block_proposals(tiny, blocks):
+    return Sam2Proposer(tiny, Sam2Config(model_type="hiera_t", **FAST))(blocks)
+
+
+def test_random_tiny_sam2_proposes_full_size_masks(block_proposals):
+    proposals = block_proposals
     assert len(proposals) >= 1
     assert full_masks(proposals.regions).dtype == torch.bool and full_masks(proposals.regions).shape[1:] == (120, 160)
     assert torch.equal(proposals.boxes, boxes_from_masks(full_masks(proposals.regions)))
@@ -80,12 +90,10 @@ def test_official_sam2_checkpoints_are_known():
         Sam2Config(model_type="hiera_xl")
 
 
-def test_sam2_takes_the_segmenters_context_and_ignores_depth(tiny):
+def test_sam2_takes_the_segmenters_context_and_ignores_depth(tiny, blocks, block_proposals):
     """The Segmenter passes depth= and K= to every proposer (with --depth, or sam6d scoring on RGB-D data)."""
-    rng = np.random.default_rng(0)
-    image = np.kron(rng.integers(0, 256, (6, 8, 3)), np.ones((20, 20, 1))).astype(np.uint8)  # 120 x 160
     proposer = Sam2Proposer(tiny, Sam2Config(model_type="hiera_t", **FAST))
-    plain = proposer(image)
-    with_depth = proposer(image, depth=np.full((120, 160), 500.0, np.float32), K=np.eye(3), scene_id=1, image_id=2)
+    plain = block_proposals
+    with_depth = proposer(blocks, depth=np.full((120, 160), 500.0, np.float32), K=np.eye(3), scene_id=1, image_id=2)
     assert len(plain) >= 1 and torch.equal(full_masks(plain.regions), full_masks(with_depth.regions))
     assert torch.equal(plain.scores, with_depth.scores)
