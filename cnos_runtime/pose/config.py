@@ -12,7 +12,9 @@ class PoseConfig:
     """hypotheses: how many of the best templates by descriptor similarity, and as many of those whose coarse
     pose verifies best (every template's, screened at `screen_samples` pixels; with depth and refinement at
     `turns` in-plane turns, the `screen_keep` best after a short ICP), are refined;
-    refine: ICP with depth, the silhouette search without; depth_tolerance: the depth agreement tolerance, a
+    refine: ICP with depth, the silhouette search without; refine_starts: how many of the poses after the short
+    ICP, best-verifying first, the full ICP refines; icp_points: at most how many of the mask's depth pixels
+    (evenly spaced) the ICP fits; depth_tolerance: the depth agreement tolerance, a
     fraction of the object's diameter; margin: the window rendered around a detection, a fraction of its box;
     verify_samples: pixels per render when hypotheses are compared; search_samples / search_evaluations:
     pixels per render and renders of the RGB-only search;
@@ -26,6 +28,8 @@ class PoseConfig:
 
     hypotheses: int = 5
     refine: bool = True
+    refine_starts: int = 12
+    icp_points: int = 300
     depth_tolerance: float = 0.05
     margin: float = 0.25
     verify_samples: int = 4096
@@ -44,10 +48,11 @@ class PoseConfig:
     def __post_init__(self) -> None:
         samples = (self.verify_samples, self.screen_samples, self.search_samples)
         counts = (self.hypotheses, self.search_evaluations, self.turns, self.screen_keep, self.objects,
-                  self.rgb_objects, self.top_views)
-        if min(counts) < 1 or min(samples) < 16:
-            raise CnosError(f"PoseConfig: hypotheses, search_evaluations, turns, screen_keep, objects, rgb_objects "
-                            f"and top_views must be >= 1 and the samples >= 16, got {counts} and {samples}")
+                  self.rgb_objects, self.top_views, self.refine_starts)
+        if min(counts) < 1 or min(samples) < 16 or self.icp_points < 6:
+            raise CnosError(f"PoseConfig: hypotheses, search_evaluations, turns, screen_keep, objects, rgb_objects, "
+                            f"top_views and refine_starts must be >= 1, the samples >= 16 and icp_points >= 6, got "
+                            f"{counts}, {samples} and {self.icp_points}")
         if not 0 < self.depth_tolerance < 1 or min(self.margin, self.relabel_margin, self.relabel_up_to) < 0:
             raise CnosError(f"PoseConfig: depth_tolerance must be in (0, 1) and margin, relabel_margin and "
                             f"relabel_up_to >= 0, got {self.depth_tolerance}, {self.margin}, {self.relabel_margin}, "

@@ -51,12 +51,14 @@ def model_box(model: ObjectModel, R: np.ndarray, t: np.ndarray, K: np.ndarray) -
 
 
 def screened(model: ObjectModel, views, K, offset, points, crop, shape, depth, tolerance: float,
-             config: PoseConfig) -> tuple[list, list[int]]:
-    """The coarse poses to refine and their views. Every template's coarse pose is verified at `screen_samples`
-    pixels; kept are the `hypotheses` best templates by descriptor similarity (`views`, best first) and the
-    `hypotheses` that verify best. With depth and refinement, every coarse pose is also turned in the image
-    plane (`turns`), and the `screen_keep` best-verifying ones are moved by a short ICP (`refine.quick_icp`)
-    and verified again: the `hypotheses` best of those, where they converge, are kept too."""
+             config: PoseConfig) -> tuple[list, list[int], list, list[int]]:
+    """The poses to compare, their views, and the poses the full ICP starts from, their views. Every template's
+    coarse pose is verified at `screen_samples` pixels; kept are the `hypotheses` best templates by descriptor
+    similarity (`views`, best first) and the `hypotheses` that verify best. With depth and refinement, every
+    coarse pose is also turned in the image plane (`turns`); those kept and the `screen_keep` best-verifying
+    ones are moved by a short ICP (`refine.quick_icp`) and verified again: the `hypotheses` best of those, where
+    they converge, are kept too, and the full ICP starts from the `refine_starts` best of them (none without
+    depth or refinement)."""
     icp_first = config.refine and points is not None and len(points) > 0
     turns = config.turns if icp_first else 1
     poses = hypotheses(model, range(len(model.rotations)), K, offset, points, turns)
@@ -70,15 +72,17 @@ def screened(model: ObjectModel, views, K, offset, points, crop, shape, depth, t
     scores = scores_of(poses)
     chosen = [int(view) * turns for view in views[:config.hypotheses]]  # as the templates show them
     best = [int(i) for i in np.argsort(scores)[::-1][:config.hypotheses] if i not in chosen]
-    kept = [poses[i] for i in chosen + best]
+    kept, starts, start_views = [poses[i] for i in chosen + best], [], []
     if icp_first:  # also the best where they converge
         pool = chosen + [int(i) for i in np.argsort(scores)[::-1][:config.screen_keep] if i not in chosen]
         moved = quick_icp(model, [poses[i] for i in pool], points)
         after = scores_of(moved)
         converged = [j for j in np.argsort(after)[::-1][:config.hypotheses].tolist() if pool[j] not in best]
+        started = np.argsort(after)[::-1][:config.refine_starts].tolist()
+        starts, start_views = [moved[j] for j in started], [pool[j] // turns for j in started]
         kept += [moved[j] for j in converged]
         best += [pool[j] for j in converged]
-    return kept, [i // turns for i in chosen + best]
+    return kept, [i // turns for i in chosen + best], starts, start_views
 
 
 def estimate_pose(model: ObjectModel, views, crop: np.ndarray, offset, K: np.ndarray, shape: tuple[int, int],
@@ -96,13 +100,14 @@ def estimate_pose(model: ObjectModel, views, crop: np.ndarray, offset, K: np.nda
     points = None
     if depth is not None:
         tight = Window.around(offset, shape, 0.0)
-        points = trim_outliers(observed_points(depth, mask_window(crop, offset, tight), K, tight), model.diameter)
+        points = trim_outliers(observed_points(depth, mask_window(crop, offset, tight), K, tight, config.icp_points),
+                               model.diameter)
     order = np.asarray(views)  # descriptor similarity, best first
-    candidates, views = screened(model, views, K, offset, points, crop, shape, depth, tolerance, config)
+    candidates, views, starts, start_views = screened(model, views, K, offset, points, crop, shape, depth,
+                                                      tolerance, config)
     coarse = time.perf_counter()
-    if config.refine and points is not None and len(points):
-        candidates += [icp(model, R, t, points) for R, t in candidates]  # the coarse poses stay candidates
-        views += views
+    candidates += [icp(model, R, t, points) for R, t in starts]  # the coarse poses stay candidates
+    views += start_views
     scores = [verify(model, R, t, K, window, mask, depth_window, tolerance).score for R, t in candidates]
     best = choose(scores, [R for R, _ in candidates], model, order, K, offset)
     R, t = candidates[best]

@@ -42,7 +42,7 @@ class Verification:
 
 
 def observed_points(depth: np.ndarray, mask_window: np.ndarray, K: np.ndarray, window: Window,
-                    limit: int = 600) -> np.ndarray:
+                    limit: int) -> np.ndarray:
     """The back-projected points [N, 3] (mm) of the window's mask pixels with depth, at most `limit` (evenly
     spaced), without those farther than the middle of the rest than the object can reach."""
     xs, ys = np.meshgrid(window.xs, window.ys)

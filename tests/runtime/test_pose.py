@@ -233,5 +233,9 @@ def test_config_is_checked():
         PoseConfig(hypotheses=0)
     with pytest.raises(CnosError, match="turns"):
         PoseConfig(turns=0)
+    with pytest.raises(CnosError, match="refine_starts"):
+        PoseConfig(refine_starts=0)
+    with pytest.raises(CnosError, match="icp_points"):
+        PoseConfig(icp_points=5)
     with pytest.raises(CnosError, match="depth_tolerance"):
         PoseConfig(depth_tolerance=2.0)
