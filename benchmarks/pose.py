@@ -20,7 +20,8 @@ have no `models_eval/`: their `models/` are used as the evaluation models (a vie
 models_info.json lists the symmetries the assets declare (scenes/assets/*.symmetries.json). Usage:
   python benchmarks/pose.py [--work DIR] [--tables scenes,lmo,lmo-rgbd] [--scenes heldout,cluttered]
       [--proposers gt,rgbd,rgbd+classical] [--images 12] [--lmo-images 20] [--lmo-pack PACK]
-      [--lmo-proposers classical,learned] [--lmo-top 3]
+      [--lmo-proposers classical,learned] [--lmo-top 3] [--modes depth-refined,...] [--objects N]
+      [--pose-config relabel_up_to=0.4,...]
 """
 
 from __future__ import annotations
@@ -145,7 +146,8 @@ def pose_and_score(work: Path, templates: tuple, args, detected: list, frames: d
     """Pose `detected` as `row` = (proposer, mode, refine) asks, write WORK/benchPROPOSERMODE{refined,coarse}_
     DATASET-test.csv and score it on `evaluated`: (AR and its parts, poses written, step seconds)."""
     (bank, descriptor, pose_models), (proposer_name, mode, refine) = templates, row
-    stage = PoseStage(bank, descriptor, pose_models, PoseConfig(refine=refine, **objects_fields(args.objects)))
+    config = PoseConfig(refine=refine, **{**objects_fields(args.objects), **args.pose_config})
+    stage = PoseStage(bank, descriptor, pose_models, config)
     pose, steps = pose_rows(stage, detected, frames, mode == "depth")
     method = f"bench{proposer_name.replace('+', 'plus')}{mode}{'refined' if refine else 'coarse'}"
     csv = write_pose_results(work / f"{method}_{dataset_name}-test.csv", pose)
@@ -318,6 +320,18 @@ def lmo_rgbd_table(work: Path, args) -> None:
 TABLES = {"scenes": scenes_table, "lmo": lmo_table, "lmo-rgbd": lmo_rgbd_table}
 
 
+def pose_fields(text: str) -> dict:
+    """'name=value,...' as PoseConfig fields, each value of its field's type."""
+    defaults, fields = PoseConfig(), {}
+    for item in filter(None, text.split(",")):
+        name, _, value = item.partition("=")
+        if not hasattr(defaults, name):
+            raise argparse.ArgumentTypeError(f"PoseConfig has no field {name!r}")
+        kind = type(getattr(defaults, name))
+        fields[name] = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
+    return fields
+
+
 def main() -> int:
     fix_mmap_threshold()
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -340,6 +354,8 @@ def main() -> int:
     parser.add_argument("--objects", type=int,
                         help="PoseConfig.objects and rgb_objects: candidate objects each detection is posed as "
                              "(default: PoseConfig's, 2 with depth and 1 RGB only)")
+    parser.add_argument("--pose-config", type=pose_fields, default={},
+                        help="PoseConfig fields, e.g. relabel_up_to=0.4,refine_starts=8 (after --objects)")
     parser.add_argument("--lmo-pack", type=Path, help="an LM-O template pack (default: onboarded into WORK)")
     args = parser.parse_args()
     args.scenes, args.proposers, args.modes = args.scenes.split(","), args.proposers.split(","), args.modes.split(",")
