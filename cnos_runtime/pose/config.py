@@ -23,8 +23,8 @@ class PoseConfig:
     label and the most similar others by the mean of their `top_views` best template similarities); the label
     changes where another object's pose verification score beats the label's by more than `relabel_margin`
     (depth tells objects apart; a silhouette hardly does, so RGB only poses the label alone); the other
-    candidates are posed only where the label's pose verifies at most `relabel_up_to` (1: always; 0.4-0.6
-    keep nearly all of the AR of the test scenes at 0.5-0.65x the pose CPU, docs/pose.md)."""
+    candidates are posed only where the label's pose verifies at most `relabel_up_to` (1: always; 0.6 keeps
+    the AR of posing them always at 0.55x the pose CPU, docs/pose.md)."""
 
     hypotheses: int = 5
     refine: bool = True
@@ -43,7 +43,7 @@ class PoseConfig:
     rgb_objects: int = 1
     top_views: int = 5
     relabel_margin: float = 0.05
-    relabel_up_to: float = 1.0
+    relabel_up_to: float = 0.6
 
     def __post_init__(self) -> None:
         samples = (self.verify_samples, self.screen_samples, self.search_samples)

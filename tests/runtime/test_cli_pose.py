@@ -202,7 +202,8 @@ def test_a_detection_labelled_as_another_object_is_relabelled_by_its_pose(truth,
     detections = Detections(MaskRegions.from_masks(torch.from_numpy(mask[None])), torch.tensor([[0.0, 0, 1, 1]]),
                             torch.tensor([2]), torch.tensor([0.8]))
     results, posed = {}, []
-    for config in (PoseConfig(objects=1), PoseConfig(), PoseConfig(relabel_up_to=0.0)):
+    for config in (PoseConfig(objects=1, relabel_up_to=1.0), PoseConfig(relabel_up_to=1.0),
+                   PoseConfig(relabel_up_to=0.0)):
         stage = PoseStage.for_bank(bank, descriptor, config)
         estimate = stage.estimate
         stage.estimate = lambda obj_id, *rest, estimate=estimate: posed.append((obj_id, estimate(obj_id, *rest))) \
