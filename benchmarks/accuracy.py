@@ -263,8 +263,8 @@ def scoring_rows(work: Path, scene: str, bank, descriptor, args, pose_models=Non
                                                      work / f"{method}_{dataset.name}-test.json")
             verified, pose_seconds = None, None
             if pose_models is not None:
-                segmenter.pose = ReusedPoses(bank, descriptor, pose_models,
-                                             PoseConfig(verify=True, **objects_fields(args.objects)), memory=memory)
+                config = PoseConfig(verify=True, **{**objects_fields(args.objects), **args.pose_config})
+                segmenter.pose = ReusedPoses(bank, descriptor, pose_models, config, memory=memory)
                 verified, posed, _ = segmentation_ap(segmenter, frames, layout,
                                                      work / f"{method}verify_{dataset.name}-test.json")
                 pose_seconds = median(posed["pose"])
@@ -347,6 +347,18 @@ def real_table(work: Path, args) -> None:
 TABLES = {"ablation": ablation_table, "scoring": scoring_table, "real": real_table}
 
 
+def pose_fields(text: str) -> dict:
+    """'name=value,...' as PoseConfig fields, each value of its field's type."""
+    defaults, fields = PoseConfig(), {}
+    for item in filter(None, text.split(",")):
+        name, _, value = item.partition("=")
+        if not hasattr(defaults, name):
+            raise argparse.ArgumentTypeError(f"PoseConfig has no field {name!r}")
+        kind = type(getattr(defaults, name))
+        fields[name] = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
+    return fields
+
+
 def main() -> int:
     fix_mmap_threshold()  # as the `cnos` command does
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -364,6 +376,8 @@ def main() -> int:
                         help="descriptors of the ablation table")
     parser.add_argument("--verify", action="store_true",
                         help="the scoring table also gets the AP with masks verified by the posed model")
+    parser.add_argument("--pose-config", type=pose_fields, default={},
+                        help="with --verify, PoseConfig fields, e.g. relabel_up_to=1 (after --objects)")
     parser.add_argument("--objects", type=int,
                         help="with --verify, PoseConfig.objects and rgb_objects: candidate objects each detection "
                              "is posed as (default: PoseConfig's, 2 with depth and 1 RGB only)")

@@ -39,7 +39,7 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 sys.path.insert(0, str(REPO / "tests"))  # helpers/pose_eval_dataset.py: LM-O's image 3 with lm_example's depth
 
 import numpy as np  # noqa: E402
-from accuracy import LM_EXAMPLE, Replay, load_frame, onboarded, render  # noqa: E402
+from accuracy import LM_EXAMPLE, Replay, load_frame, onboarded, pose_fields, render  # noqa: E402
 from helpers import pose_eval_dataset  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
@@ -318,18 +318,6 @@ def lmo_rgbd_table(work: Path, args) -> None:
 
 
 TABLES = {"scenes": scenes_table, "lmo": lmo_table, "lmo-rgbd": lmo_rgbd_table}
-
-
-def pose_fields(text: str) -> dict:
-    """'name=value,...' as PoseConfig fields, each value of its field's type."""
-    defaults, fields = PoseConfig(), {}
-    for item in filter(None, text.split(",")):
-        name, _, value = item.partition("=")
-        if not hasattr(defaults, name):
-            raise argparse.ArgumentTypeError(f"PoseConfig has no field {name!r}")
-        kind = type(getattr(defaults, name))
-        fields[name] = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
-    return fields
 
 
 def main() -> int:
