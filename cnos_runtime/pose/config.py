@@ -29,7 +29,7 @@ class PoseConfig:
     hypotheses: int = 5
     refine: bool = True
     refine_starts: int = 12
-    icp_points: int = 300
+    icp_points: int = 600
     depth_tolerance: float = 0.05
     margin: float = 0.25
     verify_samples: int = 4096

@@ -153,7 +153,10 @@ class RgbdProposer:
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
         o3d.utility.random.seed(config.seed)
         every = max(1, len(points) // PLANE_FIT_POINTS)
-        plane, _ = cloud.uniform_down_sample(every).segment_plane(config.plane_distance, 3, config.plane_iterations)
+        # probability 1: every iteration runs; Open3D's early stop depends on how its threads interleave, so the
+        # plane (and every proposal) would differ from run to run
+        plane, _ = cloud.uniform_down_sample(every).segment_plane(config.plane_distance, 3, config.plane_iterations,
+                                                                  probability=1.0)
         normal, offset = np.asarray(plane[:3]), float(plane[3])
         side = 1.0 if offset >= 0 else -1.0  # heights are positive on the camera's side of the plane
         height = side * (points @ normal + offset) / np.linalg.norm(normal)
