@@ -13,7 +13,8 @@ class PoseConfig:
     pose verifies best (every template's, screened at `screen_samples` pixels; with depth and refinement at
     `turns` in-plane turns, the `screen_keep` best after a short ICP), are refined;
     refine: ICP with depth, the silhouette search without; refine_starts: how many of the poses after the short
-    ICP, best-verifying first, the full ICP refines; icp_points: at most how many of the mask's depth pixels
+    ICP, best-verifying first, the full ICP refines (besides the `hypotheses` most similar templates' coarse
+    poses); icp_points: at most how many of the mask's depth pixels
     (evenly spaced) the ICP fits; depth_tolerance: the depth agreement tolerance, a
     fraction of the object's diameter; margin: the window rendered around a detection, a fraction of its box;
     verify_samples: pixels per render when hypotheses are compared; search_samples / search_evaluations:
@@ -28,7 +29,7 @@ class PoseConfig:
 
     hypotheses: int = 5
     refine: bool = True
-    refine_starts: int = 12
+    refine_starts: int = 7
     icp_points: int = 600
     depth_tolerance: float = 0.05
     margin: float = 0.25

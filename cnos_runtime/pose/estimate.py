@@ -57,8 +57,9 @@ def screened(model: ObjectModel, views, K, offset, points, crop, shape, depth, t
     similarity (`views`, best first) and the `hypotheses` that verify best. With depth and refinement, every
     coarse pose is also turned in the image plane (`turns`); those kept and the `screen_keep` best-verifying
     ones are moved by a short ICP (`refine.quick_icp`) and verified again: the `hypotheses` best of those, where
-    they converge, are kept too, and the full ICP starts from the `refine_starts` best of them (none without
-    depth or refinement)."""
+    they converge, are kept too; the full ICP starts from the coarse poses of the templates most similar by
+    descriptor and from the `refine_starts` best-verifying short-ICP poses (none without depth or
+    refinement)."""
     icp_first = config.refine and points is not None and len(points) > 0
     turns = config.turns if icp_first else 1
     poses = hypotheses(model, range(len(model.rotations)), K, offset, points, turns)
@@ -79,7 +80,8 @@ def screened(model: ObjectModel, views, K, offset, points, crop, shape, depth, t
         after = scores_of(moved)
         converged = [j for j in np.argsort(after)[::-1][:config.hypotheses].tolist() if pool[j] not in best]
         started = np.argsort(after)[::-1][:config.refine_starts].tolist()
-        starts, start_views = [moved[j] for j in started], [pool[j] // turns for j in started]
+        starts = [poses[i] for i in chosen] + [moved[j] for j in started]
+        start_views = [i // turns for i in chosen] + [pool[j] // turns for j in started]
         kept += [moved[j] for j in converged]
         best += [pool[j] for j in converged]
     return kept, [i // turns for i in chosen + best], starts, start_views
