@@ -28,6 +28,7 @@ from .ray import (
     import_ray,
     ray_session,
     retry_line,
+    stop_tasks,
 )
 from .steps import Progress, run_steps
 
@@ -165,8 +166,7 @@ def _onboard_ray_locked(models: list[Path], out_dir: Path, config: OnboardConfig
             commit_objects(tmp, out_dir, headers[0], existing, dict(sorted(rendered.items())))
             tmp = None
         finally:
-            for ref in running:
-                ray.cancel(ref, force=True)
+            stop_tasks(ray, running)
             if tmp is not None:
                 swap.discard(tmp)
             queue.shutdown()

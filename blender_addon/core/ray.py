@@ -101,6 +101,16 @@ def import_bpy_on_one_core() -> None:
         os.sched_setaffinity(0, cores)
 
 
+def stop_tasks(ray, refs, timeout: float = 60.0) -> None:
+    """Force-cancel the Ray tasks `refs` and wait (up to `timeout` s) until each has ended, so that none still
+    writes into a folder the caller removes next."""
+    refs = list(refs)
+    for ref in refs:
+        ray.cancel(ref, force=True)
+    if refs:
+        ray.wait(refs, num_returns=len(refs), timeout=timeout)
+
+
 def retry_line(deaths: int, tasks: list[str]) -> str:
     """The line that says `deaths` (>= 1) Ray workers died and Ray ran their `tasks` (what each renders) again."""
     if deaths == 1:

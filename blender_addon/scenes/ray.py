@@ -23,6 +23,7 @@ from ..core.ray import (
     import_ray,
     ray_session,
     retry_line,
+    stop_tasks,
 )
 from ..core.steps import Progress
 
@@ -118,8 +119,7 @@ def _render_scene_ray_locked(spec, out_dir: Path, total: int, address: str,
             swap.commit(tmp, out_dir)
             tmp = None
         finally:
-            for ref in running:
-                ray.cancel(ref, force=True)
+            stop_tasks(ray, running)
             if tmp is not None:
                 swap.discard(tmp)
             queue.shutdown()

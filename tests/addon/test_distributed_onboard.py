@@ -29,6 +29,7 @@ from blender_addon.core.config import OnboardConfig
 from blender_addon.core.errors import InputError
 from blender_addon.core.onboard import onboard
 from blender_addon.core.onboard_ray import onboard_steps_ray
+from blender_addon.core.ray import stop_tasks
 from blender_addon.core.steps import run_steps
 from blender_addon.scenes.ray import render_scene_steps_ray
 
@@ -191,6 +192,32 @@ def test_a_failing_model_fails_the_run_and_commits_nothing(local_ray, models, se
     assert "flat.ply" in str(error.value) and "zero-size mesh" in str(error.value)
     assert "\n" not in str(error.value)
     assert not out.exists() and leftovers(out) == []
+
+
+def test_stopped_tasks_have_ended_so_their_folder_stays_removed(local_ray, tmp_path):
+    def write_until_killed(folder: str) -> None:  # nested: Ray ships it by value, the workers cannot import tests
+        """Write into `folder` (making it again if removed) as a render does, until the worker dies."""
+        from pathlib import Path
+
+        for count in range(10**9):
+            Path(folder, "view").mkdir(parents=True, exist_ok=True)
+            Path(folder, "view", f"{count % 8}.png").write_bytes(b"x" * 4096)
+
+    folders = [tmp_path / f".pack.partial-{k}" for k in range(2)]
+    writer = local_ray.remote(num_cpus=1, max_calls=1)(write_until_killed)
+    refs = [writer.remote(str(folder)) for folder in folders]
+    deadline = time.monotonic() + 60
+    while not all(folder.exists() for folder in folders) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert all(folder.exists() for folder in folders)
+    stop_tasks(local_ray, refs)
+    for folder in folders:
+        shutil.rmtree(folder)
+    time.sleep(1.0)  # a worker still alive would have written again by now
+    assert list(tmp_path.iterdir()) == []
+    for ref in refs:
+        with pytest.raises(ray.exceptions.TaskCancelledError):
+            ray.get(ref, timeout=10)
 
 
 def test_an_address_where_no_ray_answers_is_a_one_line_error(local_ray, models, tmp_path):
