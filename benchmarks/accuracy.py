@@ -57,7 +57,7 @@ from cnos_runtime.descriptors import RANDOM_WEIGHTS, build_descriptor  # noqa: E
 from cnos_runtime.evaluation import evaluate  # noqa: E402
 from cnos_runtime.images import load_rgb  # noqa: E402
 from cnos_runtime.infer_bop import target_images  # noqa: E402
-from cnos_runtime.memory import fix_mmap_threshold  # noqa: E402
+from cnos_runtime.memory import tune_memory  # noqa: E402
 from cnos_runtime.pose.config import PoseConfig, objects_fields  # noqa: E402
 from cnos_runtime.pose.models import load_models  # noqa: E402
 from cnos_runtime.pose.stage import PoseStage  # noqa: E402
@@ -360,7 +360,7 @@ def pose_fields(text: str) -> dict:
 
 
 def main() -> int:
-    fix_mmap_threshold()  # as the `cnos` command does
+    tune_memory()  # as the `cnos` command does
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--work", type=Path, default=REPO / ".bench",
                         help="folder for the rendered data, packs and results (default: .bench, git-ignored)")

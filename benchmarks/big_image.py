@@ -29,7 +29,7 @@ from sam6d import sam6d_bank
 from cnos_runtime.bop_io import read_depth
 from cnos_runtime.config import MatchingConfig, Sam6dConfig, SegmenterConfig
 from cnos_runtime.descriptors import build_descriptor
-from cnos_runtime.memory import fix_mmap_threshold
+from cnos_runtime.memory import tune_memory
 from cnos_runtime.overlay import save_overlay
 from cnos_runtime.proposals import Proposals
 from cnos_runtime.results import detection_entries, write_results_atomic
@@ -37,7 +37,7 @@ from cnos_runtime.segmenter import Segmenter
 
 count, width, height, out = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), Path(sys.argv[4])
 use_depth, scoring = sys.argv[5] == "depth", sys.argv[6]
-fix_mmap_threshold()
+tune_memory()
 rng = np.random.default_rng(0)
 image = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
 small_h = round(height * 640 / width)

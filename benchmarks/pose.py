@@ -49,7 +49,7 @@ from cnos_runtime.config import SegmenterConfig  # noqa: E402
 from cnos_runtime.descriptors import build_descriptor  # noqa: E402
 from cnos_runtime.images import load_rgb  # noqa: E402
 from cnos_runtime.infer_bop import target_images  # noqa: E402
-from cnos_runtime.memory import fix_mmap_threshold  # noqa: E402
+from cnos_runtime.memory import tune_memory  # noqa: E402
 from cnos_runtime.pose.config import PoseConfig, objects_fields  # noqa: E402
 from cnos_runtime.pose.models import load_models  # noqa: E402
 from cnos_runtime.pose.stage import PoseStage  # noqa: E402
@@ -321,7 +321,7 @@ TABLES = {"scenes": scenes_table, "lmo": lmo_table, "lmo-rgbd": lmo_rgbd_table}
 
 
 def main() -> int:
-    fix_mmap_threshold()
+    tune_memory()
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--work", type=Path, default=REPO / ".bench")
     parser.add_argument("--tables", default=",".join(TABLES))

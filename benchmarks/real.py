@@ -57,7 +57,7 @@ from cnos_runtime.depth import read_camera  # noqa: E402
 from cnos_runtime.descriptors import build_descriptor  # noqa: E402
 from cnos_runtime.evaluation import EvaluationConfig, evaluate  # noqa: E402
 from cnos_runtime.images import load_rgb  # noqa: E402
-from cnos_runtime.memory import fix_mmap_threshold  # noqa: E402
+from cnos_runtime.memory import tune_memory  # noqa: E402
 from cnos_runtime.pack import load_pack  # noqa: E402
 from cnos_runtime.preprocess import proposal_image  # noqa: E402
 from cnos_runtime.proposals import PROPOSERS, build_proposer  # noqa: E402
@@ -407,7 +407,7 @@ def main(argv: list[str] | None = None) -> None:
     unknown = [p for p in args.proposers if p not in PROPOSERS] + [s for s in args.scorings if s not in tuple(SCORERS)]
     if unknown:
         parser.error(f"unknown proposer or scoring: {', '.join(unknown)}")
-    fix_mmap_threshold()
+    tune_memory()
     args.work.mkdir(parents=True, exist_ok=True)
     descriptor = build_descriptor("efficientnet_lite0")
     parts = args.parts.split(",")

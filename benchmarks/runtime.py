@@ -38,7 +38,7 @@ from cnos_runtime.bank import Bank  # noqa: E402
 from cnos_runtime.config import MatchingConfig, PreprocessConfig, Sam2Config, SamConfig  # noqa: E402
 from cnos_runtime.descriptors import RANDOM_WEIGHTS, build_descriptor  # noqa: E402
 from cnos_runtime.images import load_rgb  # noqa: E402
-from cnos_runtime.memory import fix_mmap_threshold  # noqa: E402
+from cnos_runtime.memory import tune_memory  # noqa: E402
 from cnos_runtime.preprocess import crop_regions  # noqa: E402
 from cnos_runtime.proposals import Proposals, build_proposer  # noqa: E402
 from cnos_runtime.scoring.matching import match  # noqa: E402
@@ -234,7 +234,7 @@ def memory_figures(descriptor_name: str) -> None:
 
 
 def main() -> int:
-    fix_mmap_threshold()  # as the `cnos` command does
+    tune_memory()  # as the `cnos` command does
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--image", type=Path, default=DEFAULT_IMAGE, help="RGB image (default: the CNOS demo photo)")
     parser.add_argument("--repeats", type=int, default=3)

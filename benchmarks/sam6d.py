@@ -35,7 +35,7 @@ from benchmarks.runtime import FixedProposer, random_bank, random_proposals, syn
 from cnos_runtime.bank import BANK_FORMAT, Bank, load_bank, save_bank  # noqa: E402
 from cnos_runtime.config import MatchingConfig, Sam6dConfig, SegmenterConfig  # noqa: E402
 from cnos_runtime.descriptors import RANDOM_WEIGHTS, build_descriptor  # noqa: E402
-from cnos_runtime.memory import fix_mmap_threshold  # noqa: E402
+from cnos_runtime.memory import tune_memory  # noqa: E402
 from cnos_runtime.segmenter import Segmenter  # noqa: E402
 
 DESCRIPTOR_WEIGHTS = {"efficientnet_lite0": None, "dinov2_vits14": RANDOM_WEIGHTS}
@@ -168,7 +168,7 @@ def main() -> int:
     parser.add_argument("--write-bank", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--memory-child", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
-    fix_mmap_threshold()  # as the `cnos` command does
+    tune_memory()  # as the `cnos` command does
     if args.write_bank:
         write_large_bank(args.write_bank)
         return 0

@@ -6,7 +6,7 @@ import argparse
 import importlib
 import sys
 
-from .memory import fix_mmap_threshold
+from .memory import tune_memory
 
 # Subcommand name -> module in cnos_runtime.commands exposing add_arguments(parser) and run(args) -> int.
 COMMANDS = {
@@ -32,7 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    fix_mmap_threshold()  # bounded peak memory for the whole process (cnos_runtime/memory.py)
+    tune_memory()  # bounded peak memory, huge-page tensors (cnos_runtime/memory.py)
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)

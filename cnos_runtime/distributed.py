@@ -23,7 +23,7 @@ from tqdm import tqdm
 from .batch import ImageJob, ImageResult, segment_job, timing_line
 from .config import OverlayConfig
 from .errors import CnosError
-from .memory import fix_mmap_threshold
+from .memory import tune_memory
 
 LOCAL = "local"
 """`--ray` without an address: start a Ray runtime on this machine for the run."""
@@ -117,7 +117,7 @@ class SegmenterWorker:
 
     def segment(self, image: tuple[int, int]) -> ImageResult:
         if self.segmenter is None:
-            fix_mmap_threshold()  # as the `cnos` entry point does
+            tune_memory()  # as the `cnos` entry point does
             self.segmenter = self.make_segmenter()
         (job,) = self.make_jobs(self.segmenter, images=[image])
         return segment_job(self.segmenter, job, self.pass_image_ids, self.overlay)

@@ -17,12 +17,12 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
 def keep_freed_memory() -> None:
     """This process's glibc heap keeps what is freed for reuse (mmap threshold 32 MiB, the most mallopt takes; 8 GiB
     trim threshold; 512 MiB top pad), instead of giving it back and faulting it in again for the next tensor:
-    page faults were about 15 % of the tests' CPU, most of it system time. The `cnos` command's own thresholds
-    (`fix_mmap_threshold`, which bound a long run's peak memory) are taken first, so that the CLI runs inside
-    the tests keep these. Child processes (CLI subprocesses) start with glibc's defaults."""
-    from cnos_runtime.memory import M_MMAP_THRESHOLD, M_TOP_PAD, M_TRIM_THRESHOLD, fix_mmap_threshold, mallopt
+    page faults were about 15 % of the tests' CPU, most of it system time. The `cnos` command's own settings
+    (`tune_memory`: thresholds that bound a long run's peak memory, huge-page tensors) are taken first, so that
+    the CLI runs inside the tests keep these. Child processes (CLI subprocesses) start with glibc's defaults."""
+    from cnos_runtime.memory import M_MMAP_THRESHOLD, M_TOP_PAD, M_TRIM_THRESHOLD, mallopt, tune_memory
 
-    fix_mmap_threshold()
+    tune_memory()
     mallopt(M_MMAP_THRESHOLD, 32 << 20)
     mallopt(M_TRIM_THRESHOLD, 8 << 30)
     mallopt(M_TOP_PAD, 512 << 20)

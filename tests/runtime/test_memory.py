@@ -1,9 +1,16 @@
+import json
+import os
 import platform
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
 from cnos_runtime import cli
-from cnos_runtime.memory import fix_mmap_threshold
+from cnos_runtime.memory import HUGE_PAGES_VARIABLE, fix_mmap_threshold, huge_page_tensors
+
+THP_SETTING = Path("/sys/kernel/mm/transparent_hugepage/enabled")
 
 
 @pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc only")
@@ -12,12 +19,53 @@ def test_mmap_threshold_is_set_on_glibc():
     assert fix_mmap_threshold.cache_info().currsize == 1  # once per process
 
 
-def test_the_cnos_command_sets_the_threshold_before_running(monkeypatch, tmp_path, capsys):
+def test_the_cnos_command_tunes_memory_before_running(monkeypatch, tmp_path, capsys):
     calls = []
-    monkeypatch.setattr(cli, "fix_mmap_threshold", lambda: calls.append("set"))
+    monkeypatch.setattr(cli, "tune_memory", lambda: calls.append("set"))
     assert cli.main(["bank", str(tmp_path / "missing"), "--out", str(tmp_path / "bank.safetensors")]) == 1
     assert calls == ["set"]
     assert "missing" in capsys.readouterr().err
+
+
+def test_the_test_process_has_huge_page_tensors():
+    """tests/conftest.py tunes memory as the `cnos` command does, before any tensor is made (THP_MEM_ALLOC_ENABLE=0
+    set by the user turns it off)."""
+    assert huge_page_tensors() is (os.environ[HUGE_PAGES_VARIABLE] != "0")
+
+
+# (subprocess) Makes a tensor first if asked, tunes memory as the `cnos` command does, then makes 8 activations
+# of 77 MB (a chunk of 16 crops, 96 channels at 112 x 112) and prints whether huge pages were in effect and the
+# page faults the activations took.
+HUGE_PAGES_CHILD = r"""
+import json, resource, sys
+import torch
+if sys.argv[1] == "tensor-first":
+    torch.zeros(4)
+from cnos_runtime.memory import huge_page_tensors, tune_memory
+tune_memory()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(8):
+    torch.ones(16, 96, 112, 112)
+print(json.dumps({"on": huge_page_tensors(), "faults": resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before}))
+"""
+
+
+def huge_pages_child(order: str, **env: str) -> dict:
+    environment = {key: value for key, value in os.environ.items() if key != HUGE_PAGES_VARIABLE} | env
+    result = subprocess.run([sys.executable, "-c", HUGE_PAGES_CHILD, order], capture_output=True, text=True,
+                            timeout=300, env=environment)
+    assert result.returncode == 0, result.stderr[-2000:]
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.slow  # three subprocesses that import torch
+def test_huge_page_tensors_cut_the_page_faults_and_a_users_setting_is_kept():
+    tuned = huge_pages_child("tune-first")
+    refused = huge_pages_child("tune-first", **{HUGE_PAGES_VARIABLE: "0"})
+    late = huge_pages_child("tensor-first")  # PyTorch read the (unset) variable at its first tensor
+    assert (tuned["on"], refused["on"], late["on"]) == (True, False, False)
+    if THP_SETTING.exists() and "[never]" not in THP_SETTING.read_text():
+        assert tuned["faults"] < refused["faults"] / 10, (tuned, refused)
 
 
 # (subprocess) Segments a 640x480 and a 4000x3000 image with depth and sam6d scoring, the same 30 proposals, and
@@ -30,7 +78,7 @@ import numpy as np, torch
 from cnos_runtime.bank import Bank
 from cnos_runtime.config import MatchingConfig, PreprocessConfig, Sam6dConfig, SegmenterConfig
 from cnos_runtime.descriptors import build_descriptor
-from cnos_runtime.memory import fix_mmap_threshold
+from cnos_runtime.memory import tune_memory
 from cnos_runtime.proposals import Proposals
 from cnos_runtime.segmenter import Segmenter
 
@@ -38,7 +86,7 @@ def status_mb(key):
     line = next(line for line in Path("/proc/self/status").read_text().splitlines() if line.startswith(key))
     return int(line.split()[1]) / 1024
 
-fix_mmap_threshold()
+tune_memory()
 count = 30
 rng = np.random.default_rng(0)
 small = torch.zeros(count, 480, 640, dtype=torch.bool)
