@@ -55,8 +55,10 @@ def huge_page_tensors() -> bool:
     THP_MEM_ALLOC_ENABLE is set already. It must come before the process's first tensor. True when in effect:
     PyTorch then starts such a tensor on a page boundary, where glibc's own mapping puts it 64 bytes past one."""
     os.environ.setdefault(HUGE_PAGES_VARIABLE, "1")
-    import torch
-
+    try:
+        import torch
+    except ImportError:  # an environment without PyTorch (the add-on's Blender 4.2 check): nothing to tune
+        return False
     probe = torch.empty(PROBE_BYTES, dtype=torch.uint8)  # above any mmap threshold: mapped, never touched
     return probe.data_ptr() % mmap.PAGESIZE == 0
 
