@@ -1,21 +1,47 @@
-"""Ctrl-C in the headless commands. A KeyboardInterrupt raised inside one of Cycles' Python callbacks during a
-render is swallowed by Blender (the run then goes on, or fails later with a confusing error), so SIGINT is
-recorded by a handler of our own: outside a render it raises KeyboardInterrupt at once, as Python's default
-does; during a render it is only recorded, and raised as KeyboardInterrupt as soon as the render returns."""
+"""Ctrl-C in the headless commands. A KeyboardInterrupt raised inside Blender's own Python (Cycles' callbacks,
+which also run between renders when render settings change, or an operator's wrapper) is swallowed by Blender:
+the run then goes on, or fails later with a confusing error. So SIGINT is recorded by a handler of our own: in
+our code it raises KeyboardInterrupt at once, as Python's default does; during a render, or while Blender's own
+Python runs, it is only recorded, and raised as KeyboardInterrupt on entering or leaving the next render."""
 
 import contextlib
 import signal
+import sys
 from collections.abc import Iterator
+from pathlib import Path
+
+_OUR_PACKAGE = str(Path(__file__).resolve().parents[1])
 
 
 class _State:
     installed = False
     rendering = False
     pending = False
+    blender_scripts: tuple[str, ...] = ()
+
+
+def _blender_scripts() -> tuple[str, ...]:
+    """Blender's bundled scripts folder (Cycles, the importers, bpy.ops) as given and resolved, once bpy is
+    imported."""
+    if not _State.blender_scripts and (bpy := sys.modules.get("bpy")) is not None:
+        scripts = bpy.utils.system_resource("SCRIPTS")
+        _State.blender_scripts = (scripts, str(Path(scripts).resolve()))
+    return _State.blender_scripts
+
+
+def in_blender_code(frame) -> bool:
+    """Whether `frame` or one of its callers is Blender's own Python (and not this package)."""
+    scripts = _blender_scripts()
+    while scripts and frame is not None:
+        filename = frame.f_code.co_filename
+        if filename.startswith(scripts) and not filename.startswith(_OUR_PACKAGE):
+            return True
+        frame = frame.f_back
+    return False
 
 
 def _record(signum, frame) -> None:
-    if _State.rendering:
+    if _State.rendering or in_blender_code(frame):
         _State.pending = True
         return
     raise KeyboardInterrupt
@@ -37,18 +63,24 @@ def sigint_recorded() -> Iterator[None]:
         _State.installed = _State.pending = False
 
 
+def _raise_pending() -> None:
+    if _State.pending:
+        _State.pending = False
+        raise KeyboardInterrupt
+
+
 @contextlib.contextmanager
 def during_render() -> Iterator[None]:
-    """Around one render: a SIGINT inside is recorded and raised as KeyboardInterrupt once the render is over
-    (whatever the render itself ended with). Without sigint_recorded (the UI) it changes nothing."""
+    """Around one render: a SIGINT recorded before it is raised at once; one inside is recorded and raised as
+    KeyboardInterrupt once the render is over (whatever the render itself ended with). Without sigint_recorded
+    (the UI) it changes nothing."""
     if not _State.installed:
         yield
         return
+    _raise_pending()
     _State.rendering = True
     try:
         yield
     finally:
         _State.rendering = False
-        if _State.pending:
-            _State.pending = False
-            raise KeyboardInterrupt
+        _raise_pending()

@@ -73,6 +73,35 @@ def test_ctrl_c_during_the_renders_says_interrupted_and_exits_130(tmp_path, dela
     assert sorted(path.name for path in tmp_path.iterdir()) == [".pack.lock", "cube.glb"]
 
 
+# Sends SIGINT from inside Cycles' pass registration (Blender's own Python, run between renders too), on its
+# 3rd call, then onboards: the interrupt must not be swallowed there.
+SIGINT_IN_CYCLES = """
+import signal, sys
+import bpy
+import cycles.engine
+register_passes, calls = cycles.engine.register_passes, []
+def interrupted_register_passes(*args):
+    calls.append(1)
+    if len(calls) == 3:
+        signal.raise_signal(signal.SIGINT)
+    return register_passes(*args)
+cycles.engine.register_passes = interrupted_register_passes
+from blender_addon.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_ctrl_c_inside_a_cycles_callback_says_interrupted_and_exits_130(tmp_path, default_sigint):
+    model = tmp_path / "cube.glb"
+    trimesh.creation.box((0.04, 0.02, 0.03)).export(model)
+    result = subprocess.run([sys.executable, "-c", SIGINT_IN_CYCLES, str(model), "--out", str(tmp_path / "pack"),
+                             "--views", "42", "--samples", "1", "--resolution", "32"], cwd=REPO,
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 130, result.stderr
+    assert "cnos-onboard: interrupted" in result.stderr and "Traceback" not in result.stderr
+    assert sorted(path.name for path in tmp_path.iterdir()) == [".pack.lock", "cube.glb"]
+
+
 def test_obj_with_a_missing_texture_gives_one_error_line_without_blender_noise(tmp_path):
     trimesh.creation.box((0.05, 0.05, 0.05)).export(tmp_path / "box.obj")
     (tmp_path / "box.mtl").write_text("newmtl skin\nKd 1 1 1\nmap_Kd skin_diffuse.png\n")
